@@ -18,7 +18,7 @@ part() {  # name limit script args...
 want closed_loop && part closed_loop ${CL_S:-150} bench_closed_loop.py --mjx --batches ${CL_B:-4096,32768} --steps 200 --repeat 2 --iterations 1 --ls-iterations 4 --variants physics,impedax
 want batched && part batched 55 bench_batched.py --batches 1,64,1024,4096,16384,65536
 want long_run && part long_run 40 long_run.py --skip-closed-loop --device gpu
-want tune && part tune ${TUNE_S:-215} tune_gains.py --tasks panda_track --n-envs 256 --horizon 200 --method-time-s 20 --share-compile
+want tune && part tune ${TUNE_S:-215} tune_gains.py ${TUNE_ARGS:---tasks panda_track --n-envs 256 --horizon 200 --method-time-s 20 --share-compile}
 want gradients && part gradients 60 bench_gradients.py --horizons 100 --batches 1024
 want distributed && part distributed 30 bench_distributed.py --batch-per-device 8192 --steps 100
 echo total $SECONDS s

@@ -13,7 +13,8 @@ import mujoco
 import numpy as np
 
 import impedax as ix
-from impedax.measure import measure_mjx, measure_mujoco
+from impedax import orientation as ori
+from impedax.measure import measure_mjx
 from impedax.sim.env import Env, PhysicsState, SimState
 from impedax.sim.policies import impedance_policy
 
@@ -189,7 +190,11 @@ def _mjx_env_step(env: Env, policy, mx, single, params, disturbance_fn):
 
 
 class _CBatch:
-    """Scratch ``MjData`` (and, with model randomization, ``MjModel``) per env for the C backend."""
+    """Per-env ``MjModel``/``MjData`` of the C backend and the (B, ...) buffers its loop writes into.
+
+    The physics of a rollout stays in the ``MjData`` between control steps (a state whose ``physics`` is
+    ``None`` means "what the ``MjData`` hold"); each step copies the raw kinematics (``mj_step1``'s output)
+    into the buffers, and the jitted controller call turns them into :class:`~impedax.Measurement` s."""
 
     def __init__(self, env: Env, B: int, mp):
         self.env = env
@@ -212,6 +217,37 @@ class _CBatch:
         self.site_ids = np.array([a.site_id for a in env.arms])
         self.base_ids = np.array([a.base_body_id for a in env.arms])
         self.table = set(int(g) for g in env.table_geoms)
+        m, A = base, env.n_arms
+        z = lambda *s: np.zeros((B,) + s)  # noqa: E731
+        self.raw = dict(qpos=z(m.nq), qvel=z(m.nv), qfrc_bias=z(m.nv), site_xpos=z(m.nsite, 3),
+                        xpos=z(m.nbody, 3), xmat=z(m.nbody, 9), xquat=z(m.nbody, 4), jacp=z(A, 3, m.nv),
+                        jacr=z(A, 3, m.nv), mass=z(m.nv, m.nv))
+        self.ctrl = z(m.nu)
+        self.disturbed = np.zeros(B, bool)  # xfrc_applied set in the last step
+
+    def load(self, ph: PhysicsState):
+        """Write ``ph`` into the ``MjData``."""
+        for b, (m, d) in enumerate(zip(self.models, self.datas)):
+            d.qpos[:], d.qvel[:], d.qacc_warmstart[:], d.time = ph.qpos[b], ph.qvel[b], ph.qacc_warmstart[b], ph.time[b]
+            if m.na:
+                d.act[:] = ph.act[b]
+
+    def read(self) -> PhysicsState:
+        """The physics the ``MjData`` hold, as a :class:`PhysicsState` (copies)."""
+        ds = self.datas
+        return PhysicsState(qpos=np.stack([d.qpos for d in ds]), qvel=np.stack([d.qvel for d in ds]),
+                            act=np.stack([d.act for d in ds]),
+                            qacc_warmstart=np.stack([d.qacc_warmstart for d in ds]), time=np.array([d.time for d in ds]))
+
+
+def _c_batch(env: Env, B: int, mp) -> _CBatch:
+    """A :class:`_CBatch` for ``B`` envs; reused across calls when the envs share ``env.model``."""
+    if env.randomization != type(env.randomization)():
+        return _CBatch(env, B, mp)
+    key = ("c_batch", B)
+    if key not in env._jit_cache:
+        env._jit_cache[key] = _CBatch(env, B, mp)
+    return env._jit_cache[key]
 
 
 def _copy(m):
@@ -237,69 +273,92 @@ def _c_contact_force(batch: _CBatch, m, d, A):
     return out
 
 
+def _c_measurement(env: Env, raw) -> ix.Measurement:
+    """(B, A, ...) measurements from the raw per-env kinematics of :class:`_CBatch` (same math as
+    :func:`impedax.measure.measure_mujoco`, batched, in the jitted controller call)."""
+    dtype = jnp.result_type(float)
+    raw = {k: jnp.asarray(v, dtype) for k, v in raw.items()}
+    sites, bases = np.array([a.site_id for a in env.arms]), np.array([a.base_body_id for a in env.arms])
+    site_bodies, site_quat = env._flange_body, jnp.asarray(env.model.site_quat[sites], dtype)
+    qadr, dadr = env._qadr, env._dadr  # (A, n)
+    rot_b = raw["xmat"][:, bases].reshape(-1, len(bases), 3, 3)  # (B, A, 3, 3)
+    rot_t = jnp.swapaxes(rot_b, -1, -2)
+    position = jnp.einsum("baij,baj->bai", rot_t, raw["site_xpos"][:, sites] - raw["xpos"][:, bases])
+    take = jax.vmap(lambda j, d: j[:, :, d], in_axes=(1, 0), out_axes=1)  # (B, A, 3, nv) -> (B, A, 3, n)
+    jac = jnp.concatenate([rot_t @ take(raw["jacp"], dadr), rot_t @ take(raw["jacr"], dadr)], -2)
+    q_site = ori.multiply(raw["xquat"][:, site_bodies], site_quat)
+    orientation = ori.multiply(ori.conjugate(raw["xquat"][:, bases]), q_site)
+    mass = jax.vmap(lambda d: raw["mass"][:, d[:, None], d[None, :]], out_axes=1)(dadr)
+    return ix.Measurement(q=raw["qpos"][:, qadr], dq=raw["qvel"][:, dadr], position=position,
+                          orientation=orientation, jacobian=jac, mass_matrix=mass, bias=raw["qfrc_bias"][:, dadr])
+
+
 def _c_control_fn(env: Env, policy):
+    """Jitted batched measurement + policy + controller of the C loop:
+    ``(cstate, raw, task, time, params, keys, contact_force) -> (tau, cstate, out, keys, disturbance, time)``."""
     key = ("c_control", policy)
     if key not in env._jit_cache:
-        def fn(cstate, meas, ts, t, params, keys, cf):
+        def fn(cstate, raw, ts, t, params, keys, cf):
+            meas = _c_measurement(env, raw)
+
             def one(c, m, s, tt, k, f):
                 k, sub = jax.random.split(k)
                 tau, c, out = env.control(c, m, s, tt, params, sub, f, policy)
                 return tau, c, out, k, env.task.disturbance(s, tt)
-            return jax.vmap(one)(cstate, meas, ts, t, keys, cf)
+            tau, c, out, k, dist = jax.vmap(one)(cstate, meas, ts, t, keys, cf)
+            out["jacobian"] = meas.jacobian
+            return tau, c, out, k, dist, t + env.control_dt
         env._jit_cache[key] = jax.jit(fn)
     return env._jit_cache[key]
 
 
-def _c_step(env: Env, batch: _CBatch, state: SimState, control_step):
-    """One control period of all envs on the C engine (numpy state in and out).
+def _c_step(env: Env, batch: _CBatch, state: SimState, control_step, sync: bool = True):
+    """One control period of all envs on the C engine.
 
-    ``control_step(cstate, meas, task, time, keys, contact_force) -> (tau, cstate, out, keys, disturbance)``
-    is the jitted, batched policy + controller.
+    ``control_step(cstate, raw, task, time, keys, contact_force) -> (tau, cstate, out, keys, disturbance,
+    time)`` is the jitted batched measurement + policy + controller (:func:`_c_control_fn`). With
+    ``sync=False`` the new state's ``physics`` is ``None``: it stays in ``batch``'s ``MjData`` (``batch.read()``
+    copies it out), which a state with ``physics=None`` continues from; what a rollout does between its steps.
     """
-    ph = state.physics
-    B, A = ph.qpos.shape[0], env.n_arms
-    n = env.n_joints
-    meas_f = {f: np.zeros((B, A) + s) for f, s in (("q", (n,)), ("dq", (n,)), ("position", (3,)),
-                                                      ("orientation", (4,)), ("jacobian", (6, n)),
-                                                      ("mass_matrix", (n, n)), ("bias", (n,)))}
-    for b in range(B):
-        m, d = batch.models[b], batch.datas[b]
-        d.qpos[:], d.qvel[:], d.qacc_warmstart[:], d.time = ph.qpos[b], ph.qvel[b], ph.qacc_warmstart[b], ph.time[b]
-        if m.na:
-            d.act[:] = ph.act[b]
+    if state.physics is not None:
+        batch.load(state.physics)
+    B, A = len(batch.datas), env.n_arms
+    raw = batch.raw
+    jp, jr, M = raw["jacp"], raw["jacr"], raw["mass"]
+    sites = [int(s) for s in batch.site_ids]
+    for b, (m, d) in enumerate(zip(batch.models, batch.datas)):
         mujoco.mj_step1(m, d)
-        for i, arm in enumerate(env.arms):
-            mm = measure_mujoco(m, d, arm)
-            for f in meas_f:
-                meas_f[f][b, i] = getattr(mm, f)
-    dtype = np.dtype(jnp.result_type(float))
-    meas = ix.Measurement(**{f: v.astype(dtype) for f, v in meas_f.items()})
-    tau, cstate, out, keys, dist = control_step(state.controller, meas, state.task, state.time, state.key,
-                                                state.contact_force)
-    tau_np, dist_np = np.asarray(tau, float), np.asarray(dist, float)
-    qpos, qvel = np.empty_like(ph.qpos), np.empty_like(ph.qvel)
-    warm, act, tm = np.empty_like(ph.qacc_warmstart), np.empty_like(ph.act), np.empty_like(ph.time)
+        for i, s in enumerate(sites):
+            mujoco.mj_jacSite(m, d, jp[b, i], jr[b, i], s)
+        mujoco.mj_fullM(m, d, M[b])
+        raw["qpos"][b], raw["qvel"][b], raw["qfrc_bias"][b] = d.qpos, d.qvel, d.qfrc_bias
+        raw["site_xpos"][b], raw["xpos"][b], raw["xmat"][b], raw["xquat"][b] = d.site_xpos, d.xpos, d.xmat, d.xquat
+    tau, cstate, out, keys, dist, t_new = control_step(state.controller, raw, state.task, state.time, state.key,
+                                                       state.contact_force)
+    ctrl = batch.ctrl
+    ctrl[:, env._act.ravel()] = np.asarray(tau, float).reshape(B, -1)
+    dist_np = np.asarray(dist, float)
+    disturbed = np.any(dist_np != 0.0, axis=(1, 2))
     cf = np.zeros((B, A))
-    for b in range(B):
-        m, d = batch.models[b], batch.datas[b]
-        d.ctrl[env._act.ravel()] = tau_np[b].ravel()
-        d.xfrc_applied[:] = 0.0
-        if np.any(dist_np[b]):
-            d.xfrc_applied[env._flange_body] = env.flange_xfrc(
-                dist_np[b], d.site_xpos[batch.site_ids], d.xipos[env._flange_body],
-                d.xmat[batch.base_ids].reshape(-1, 3, 3))
+    for b, (m, d) in enumerate(zip(batch.models, batch.datas)):
+        d.ctrl[:] = ctrl[b]
+        if disturbed[b] or batch.disturbed[b]:
+            d.xfrc_applied[:] = 0.0
+            if disturbed[b]:
+                d.xfrc_applied[env._flange_body] = env.flange_xfrc(
+                    dist_np[b], d.site_xpos[batch.site_ids], d.xipos[env._flange_body],
+                    d.xmat[batch.base_ids].reshape(-1, 3, 3))
         mujoco.mj_step2(m, d)
         for _ in range(env.physics_substeps - 1):
             mujoco.mj_step(m, d)
-        cf[b] = _c_contact_force(batch, m, d, A)
-        qpos[b], qvel[b], warm[b], tm[b] = d.qpos, d.qvel, d.qacc_warmstart, d.time
-        if m.na:
-            act[b] = d.act
+        if batch.table:
+            cf[b] = _c_contact_force(batch, m, d, A)
+    batch.disturbed = disturbed
+    dtype = np.dtype(jnp.result_type(float))
     out = dict(out)
     out["contact_force"] = cf.astype(dtype)
-    out["jacobian"] = meas.jacobian
-    new = state.replace(physics=PhysicsState(qpos, qvel, act, warm, tm), controller=cstate, key=keys,
-                        time=state.time + env.control_dt, contact_force=cf.astype(dtype))
+    physics = batch.read() if sync else None
+    new = state.replace(physics=physics, controller=cstate, key=keys, time=t_new, contact_force=out["contact_force"])
     return new, out
 
 
@@ -392,7 +451,7 @@ def rollout(env: Env, state: SimState, policy=impedance_policy, params=None, n_s
         return fn(state, params)
     # C backend: Python loop over control steps, one jitted controller call per step for the batch
     B = state.time.shape[0]
-    batch = _CBatch(env, B, state.model)
+    batch = _c_batch(env, B, state.model)
     acc = _metrics_init(B, env.n_arms, jnp.result_type(float))
     control = _c_control_fn(env, policy)
     control_step = lambda c, m, s, t, k, f: control(c, m, s, t, params, k, f)  # noqa: E731
@@ -408,9 +467,9 @@ def rollout(env: Env, state: SimState, policy=impedance_policy, params=None, n_s
         env._jit_cache[mkey] = jax.jit(lambda a, o, p: _metrics_update(a, o, p, env.control_dt, tau_max,
                                                                           env.config.delta_tau_max))
     update = env._jit_cache[mkey]
-    for _ in it:
+    for i in it:
         prev_tau = state.controller.tau
-        state, out = _c_step(env, batch, state, control_step)
+        state, out = _c_step(env, batch, state, control_step, sync=i == n_steps - 1)
         if metrics:
             acc = update(acc, {k: out[k] for k in _METRIC_INPUTS}, prev_tau)
         for r in record:
@@ -426,14 +485,18 @@ def step(env: Env, state: SimState, command: ix.Command):
     key = ("step_command", env.backend, env.model_randomized)
     if env.backend == "mujoco":
         if key not in env._jit_cache:
-            def fn(cstate, meas, ts, t, cmd, keys, cf):
+            def fn(cstate, raw, ts, t, cmd, keys, cf):
+                meas = _c_measurement(env, raw)
+
                 def one(c, m, s, tt, cc, k, f):
                     tau, c, out = env.control(c, m, s, tt, cc, k, f, policy)
                     return tau, c, out, k, env.task.disturbance(s, tt)
-                return jax.vmap(one)(cstate, meas, ts, t, cmd, keys, cf)
+                tau, c, out, k, dist = jax.vmap(one)(cstate, meas, ts, t, cmd, keys, cf)
+                out["jacobian"] = meas.jacobian
+                return tau, c, out, k, dist, t + env.control_dt
             env._jit_cache[key] = jax.jit(fn)
         fn = env._jit_cache[key]
-        batch = _CBatch(env, state.time.shape[0], state.model)
+        batch = _c_batch(env, state.time.shape[0], state.model)
         return _c_step(env, batch, state, lambda c, m, s, t, k, f: fn(c, m, s, t, command, k, f))
     mx = env.mjx_model
     if key not in env._jit_cache:
