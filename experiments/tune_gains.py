@@ -435,6 +435,7 @@ def plot_curves(name, curves, default_loss, path):
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    import matplotlib.ticker
 
     fig, axes = plt.subplots(1, 2, figsize=(11, 4))
     for m, c in curves.items():
@@ -445,6 +446,7 @@ def plot_curves(name, curves, default_loss, path):
             ax.axhline(default_loss, color="k", ls="--", lw=1, label="default gains")
         ax.set_xscale("log")
         ax.set_yscale("log")
+        ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())  # decade labels only
         ax.set_xlabel(xl)
         ax.set_ylabel("best training loss")
         ax.grid(True, which="both", alpha=0.3)
