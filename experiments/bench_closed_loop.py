@@ -16,10 +16,11 @@ Ratios are env-steps/s of each row over ``physics`` (goal for impedax: >= 0.95).
 control period (``physics_substeps`` physics steps; 1 for the embedded models at 1 kHz).
 
 MuJoCo C (``--c``, batches ``--c-batches``, CPU): ``physics`` (``mj_step1``, ``ctrl = qfrc_bias``,
-``mj_step2`` per env) vs ``impedax`` (``impedax.sim.rollout`` on the C backend: per-env measurement with
-``mj_jacSite``/``mj_fullM`` and one jitted batched controller call per control step), and ``impedax-packed``:
-the same loop with the controller as one AOT-compiled batched executable over packed arrays (what the C
-backend could do; see ``_packed_c_loop``).
+``mj_step2`` per env) vs ``impedax`` (``impedax.sim.rollout`` on the C backend: per env ``mj_step1``,
+``mj_jacSite``, ``mj_fullM`` and raw array copies, then one jitted batched measurement + controller call per
+control step), and ``impedax-packed``: an independent loop with the controller as one AOT-compiled batched
+executable over packed arrays (``impedax.realtime``'s layouts; a cross-check of the same closed loop, see
+``_packed_c_loop``).
 
     python experiments/bench_closed_loop.py --out results/                      # MJX if a GPU is there, and C
     python experiments/bench_closed_loop.py --mjx --batches 4096,32768 --out $OUT  # GPU
@@ -192,8 +193,8 @@ def c_rows(a):
 def _packed_c_loop(env, state, datas, n_steps):
     """The C closed loop with the controller as one AOT-compiled, batched executable over packed arrays.
 
-    What ``impedax.sim``'s C backend could do per control step (see PERFORMANCE.md): per env ``mj_step1``, the
-    measurement written straight into one (B, M) float array (``mj_jacSite``, ``qfrc_bias``; no mass matrix
+    An independent implementation of the closed loop (its final joint positions are compared with
+    ``impedax.sim``'s): per env ``mj_step1``, the measurement written straight into one (B, M) float array (``mj_jacSite``, ``qfrc_bias``; no mass matrix
     unless ``nullspace="dynamic"``), one controller call for the batch (the layouts of ``impedax.realtime``),
     ``ctrl = tau``, ``mj_step2``. The command holds the home pose with the default gains (the Hold task).
     """

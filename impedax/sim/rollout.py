@@ -199,10 +199,9 @@ class _CBatch:
     def __init__(self, env: Env, B: int, mp):
         self.env = env
         base = env.model
-        randomized = env.randomization != type(env.randomization)()
         self.models = []
         for b in range(B):
-            if randomized:
+            if env.model_randomized:
                 m = _copy(base)
                 m.body_mass[:] = mp.body_mass[b]
                 m.body_ipos[:] = mp.body_ipos[b]
@@ -215,6 +214,7 @@ class _CBatch:
         self.datas = [mujoco.MjData(m) for m in self.models]
         self.geom_arm = _geom_arm(env)
         self.site_ids = np.array([a.site_id for a in env.arms])
+        self.sites = [int(s) for s in self.site_ids]  # for mj_jacSite in the loop
         self.base_ids = np.array([a.base_body_id for a in env.arms])
         self.table = set(int(g) for g in env.table_geoms)
         m, A = base, env.n_arms
@@ -242,7 +242,7 @@ class _CBatch:
 
 def _c_batch(env: Env, B: int, mp) -> _CBatch:
     """A :class:`_CBatch` for ``B`` envs; reused across calls when the envs share ``env.model``."""
-    if env.randomization != type(env.randomization)():
+    if env.model_randomized:
         return _CBatch(env, B, mp)
     key = ("c_batch", B)
     if key not in env._jit_cache:
@@ -293,19 +293,21 @@ def _c_measurement(env: Env, raw) -> ix.Measurement:
                           orientation=orientation, jacobian=jac, mass_matrix=mass, bias=raw["qfrc_bias"][:, dadr])
 
 
-def _c_control_fn(env: Env, policy):
+def _c_control_fn(env: Env, policy, batched_params: bool = False):
     """Jitted batched measurement + policy + controller of the C loop:
-    ``(cstate, raw, task, time, params, keys, contact_force) -> (tau, cstate, out, keys, disturbance, time)``."""
-    key = ("c_control", policy)
+    ``(cstate, raw, task, time, params, keys, contact_force) -> (tau, cstate, out, keys, disturbance, time)``;
+    ``params`` shared by all envs, or with ``batched_params`` one per env (B leading, e.g. a Command)."""
+    key = ("c_control", policy, batched_params)
     if key not in env._jit_cache:
         def fn(cstate, raw, ts, t, params, keys, cf):
             meas = _c_measurement(env, raw)
 
-            def one(c, m, s, tt, k, f):
+            def one(c, m, s, tt, p, k, f):
                 k, sub = jax.random.split(k)
-                tau, c, out = env.control(c, m, s, tt, params, sub, f, policy)
+                tau, c, out = env.control(c, m, s, tt, p, sub, f, policy)
                 return tau, c, out, k, env.task.disturbance(s, tt)
-            tau, c, out, k, dist = jax.vmap(one)(cstate, meas, ts, t, keys, cf)
+            tau, c, out, k, dist = jax.vmap(one, in_axes=(0, 0, 0, 0, 0 if batched_params else None, 0, 0))(
+                cstate, meas, ts, t, params, keys, cf)
             out["jacobian"] = meas.jacobian
             return tau, c, out, k, dist, t + env.control_dt
         env._jit_cache[key] = jax.jit(fn)
@@ -325,10 +327,9 @@ def _c_step(env: Env, batch: _CBatch, state: SimState, control_step, sync: bool 
     B, A = len(batch.datas), env.n_arms
     raw = batch.raw
     jp, jr, M = raw["jacp"], raw["jacr"], raw["mass"]
-    sites = [int(s) for s in batch.site_ids]
     for b, (m, d) in enumerate(zip(batch.models, batch.datas)):
         mujoco.mj_step1(m, d)
-        for i, s in enumerate(sites):
+        for i, s in enumerate(batch.sites):
             mujoco.mj_jacSite(m, d, jp[b, i], jr[b, i], s)
         mujoco.mj_fullM(m, d, M[b])
         raw["qpos"][b], raw["qvel"][b], raw["qfrc_bias"][b] = d.qpos, d.qvel, d.qfrc_bias
@@ -484,18 +485,7 @@ def step(env: Env, state: SimState, command: ix.Command):
     policy = _CommandPolicy()
     key = ("step_command", env.backend, env.model_randomized)
     if env.backend == "mujoco":
-        if key not in env._jit_cache:
-            def fn(cstate, raw, ts, t, cmd, keys, cf):
-                meas = _c_measurement(env, raw)
-
-                def one(c, m, s, tt, cc, k, f):
-                    tau, c, out = env.control(c, m, s, tt, cc, k, f, policy)
-                    return tau, c, out, k, env.task.disturbance(s, tt)
-                tau, c, out, k, dist = jax.vmap(one)(cstate, meas, ts, t, cmd, keys, cf)
-                out["jacobian"] = meas.jacobian
-                return tau, c, out, k, dist, t + env.control_dt
-            env._jit_cache[key] = jax.jit(fn)
-        fn = env._jit_cache[key]
+        fn = _c_control_fn(env, policy, batched_params=True)  # splits each env's key, as the MJX step does
         batch = _c_batch(env, state.time.shape[0], state.model)
         return _c_step(env, batch, state, lambda c, m, s, t, k, f: fn(c, m, s, t, command, k, f))
     mx = env.mjx_model
