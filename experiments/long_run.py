@@ -192,6 +192,10 @@ def closed_loop_long_run(n_envs: int = 32, n_steps: int = 20_000, seed: int = 0,
                 env_steps_per_s=n_envs * n_steps / wall)
 
 
+# --device -> jax_platforms ("gpu" would make JAX initialise ROCm too and fail on a CUDA machine)
+_PLATFORMS = {"cpu": "cpu", "gpu": "cuda,cpu", "cuda": "cuda,cpu", "rocm": "rocm,cpu", "tpu": "tpu,cpu"}
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--envs", type=int, default=1024)
@@ -202,13 +206,16 @@ def main(argv=None):
     p.add_argument("--float32", action="store_true", help="run the controller part in float32 (default float64)")
     p.add_argument("--skip-closed-loop", action="store_true")
     p.add_argument("--quick", action="store_true", help="256 x 2000 controller, 4 x 1000 closed loop")
-    p.add_argument("--device", default="auto", choices=("auto", "cpu", "gpu", "tpu"),
-                   help="JAX platform of the controller scan (auto: JAX's default, the GPU where present); the "
-                        "closed-loop part always runs on MuJoCo C (CPU)")
+    p.add_argument("--device", default="auto", choices=("auto", "cpu", "gpu", "cuda", "rocm", "tpu"),
+                   help="JAX platform of the controller scan (auto: JAX's default, the GPU where present; gpu: "
+                        "CUDA, since jax_platforms='gpu' also asks for ROCm); the closed-loop part always runs "
+                        "on MuJoCo C (CPU)")
     p.add_argument("--out", default="results/long_run")
     a = p.parse_args(argv)
-    if a.device != "auto":
-        jax.config.update("jax_platforms", a.device)
+    if a.device != "auto":  # JAX's platform names; the CPU stays available for host-side work
+        jax.config.update("jax_platforms", _PLATFORMS[a.device])
+        if jax.default_backend() != {"cuda": "gpu", "rocm": "gpu"}.get(a.device, a.device):
+            p.error(f"--device {a.device}: JAX's default backend is {jax.default_backend()!r}")
     if not a.float32:
         jax.config.update("jax_enable_x64", True)
     if a.quick:
