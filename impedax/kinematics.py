@@ -1,9 +1,11 @@
-"""Serial-chain kinematics of URDF arms in pure JAX: forward kinematics, geometric Jacobian, :class:`Measurement`.
+"""Serial-chain kinematics and dynamics of URDF arms in pure JAX: forward kinematics, geometric Jacobian,
+joint-space mass matrix, gravity and Coriolis torques, :class:`Measurement`.
 
-:func:`from_urdf` parses a URDF once (with pytorch-kinematics' URDF parser, imported lazily: neither
-``import impedax`` nor ``import impedax.kinematics`` imports torch) and extracts the constant geometry of the
-path ``base_link -> end_link``. The returned :class:`SerialChain` is a pytree of numpy constants; its methods
-are pure JAX (jit, vmap, grad; any leading batch axes on ``q``) and never touch torch.
+:func:`from_urdf` parses a URDF once (:mod:`impedax.urdf`, ``xml.etree`` only: no torch anywhere) and
+extracts the constant geometry and inertia of the path ``base_link -> end_link``. The returned
+:class:`SerialChain` is a pytree of numpy constants; its methods are pure JAX (jit, vmap, grad; any leading
+batch axes on ``q``). The dynamics (:meth:`SerialChain.mass_matrix`, :meth:`~SerialChain.bias`,
+:meth:`~SerialChain.gravity`, :meth:`~SerialChain.inverse_dynamics`) are in :mod:`impedax.dynamics`.
 
 Conventions (those of :mod:`impedax.types`): everything in the ``base_link`` frame; quaternions (w, x, y, z)
 with ``w >= 0``; Jacobians 6 x n, translation rows first, geometric, at the end-link origin.
@@ -13,7 +15,7 @@ local z axis: a joint of (unit) axis ``a`` is ``A Rz(q) A^T`` with a constant ``
 ``A``, ``A^T`` are folded into the neighbouring constant transforms together with the joint origins and all
 fixed joints. The chain is then ``C_0 M_1(q_1) C_1 ... M_n(q_n) C_n`` with constant rigid transforms ``C_k``
 (3x3 rotation + 3-vector) and ``M_i`` a rotation about z (revolute) or a translation along z (prismatic).
-The loop over the joints is unrolled in Python on scalars at trace time, so the jitted ``measure`` is
+The loop over the joints is unrolled in Python on scalars at trace time, so the jitted kinematics is
 loop-free straight-line XLA code (about 500 flops for a 7-DoF arm); when the chain's arrays are concrete
 (closed over, not traced), multiplications by the structural zeros and ones of the ``C_k`` are removed at
 trace time (entries within 1e-13 of 0 or +-1, e.g. ``cos(pi/2)``, are rounded to them when the chain is
@@ -23,39 +25,21 @@ built). For a real robot's loop, close over the chain: ``measure = jax.jit(chain
 from __future__ import annotations
 
 import dataclasses
-import math
-import os
-from pathlib import Path
-from typing import Any, Optional, Sequence
+from typing import Any, Optional
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from impedax import _urdf_chain, urdf
+from impedax import dynamics as dynamics_mod
+from impedax._folding import _add, _as_consts, _cross, _dot, _matrix_to_quat, _mul, _quat_from_rows, _sub  # noqa: F401
+from impedax._urdf_chain import snap as _snap
 from impedax.types import Measurement
 
 Array = Any
 
 __all__ = ["SerialChain", "from_urdf"]
-
-_SNAP = 1e-13
-_SUPPORTED = ("revolute", "continuous", "prismatic", "fixed")
-
-
-# --------------------------------------------------------------------------------------------------------------
-# small numpy rotation helpers (construction time, float64)
-# --------------------------------------------------------------------------------------------------------------
-
-
-def _rpy_matrix(rpy) -> np.ndarray:
-    """URDF ``rpy``: fixed-axis x-y-z rotations, ``R = Rz(yaw) Ry(pitch) Rx(roll)``."""
-    r, p, y = (float(v) for v in rpy)
-    cr, sr, cp, sp, cy, sy = math.cos(r), math.sin(r), math.cos(p), math.sin(p), math.cos(y), math.sin(y)
-    return np.array([
-        [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
-        [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
-        [-sp, cp * sr, cp * cr],
-    ])
 
 
 def _quat_matrix_np(q) -> np.ndarray:
@@ -65,122 +49,6 @@ def _quat_matrix_np(q) -> np.ndarray:
         [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
         [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
     ])
-
-
-def _z_to(axis: np.ndarray) -> np.ndarray:
-    """A rotation ``A`` with ``A @ e_z == axis`` (unit); exact for the coordinate axes."""
-    flip = axis[2] < 0.0
-    b = -axis if flip else axis  # b_z >= 0: the minimal rotation z -> b is well conditioned
-    v = np.array([-b[1], b[0], 0.0])  # e_z x b
-    vx = np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
-    a = np.eye(3) + vx + vx @ vx / (1.0 + b[2])
-    return a @ np.diag([1.0, -1.0, -1.0]) if flip else a
-
-
-def _snap(x: np.ndarray, ones: bool) -> np.ndarray:
-    x = np.where(np.abs(x) < _SNAP, 0.0, x)
-    if ones:
-        x = np.where(np.abs(x - 1.0) < _SNAP, 1.0, x)
-        x = np.where(np.abs(x + 1.0) < _SNAP, -1.0, x)
-    return x
-
-
-# --------------------------------------------------------------------------------------------------------------
-# scalar expression helpers: a value is a Python float (a known constant, folded at trace time) or an array
-# --------------------------------------------------------------------------------------------------------------
-
-
-def _mul(a, b):
-    if isinstance(a, float):
-        if isinstance(b, float):
-            return a * b
-        if a == 0.0:
-            return 0.0
-        if a == 1.0:
-            return b
-        if a == -1.0:
-            return -b
-        return a * b
-    if isinstance(b, float):
-        return _mul(b, a)
-    return a * b
-
-
-def _add(a, b):
-    if isinstance(a, float):
-        if isinstance(b, float):
-            return a + b
-        if a == 0.0:
-            return b
-    elif isinstance(b, float) and b == 0.0:
-        return a
-    return a + b
-
-
-def _neg(a):
-    return -a
-
-
-def _sub(a, b):
-    return _add(a, _neg(b))
-
-
-def _dot(us, vs):
-    out = 0.0
-    for u, v in zip(us, vs):
-        out = _add(out, _mul(u, v))
-    return out
-
-
-def _cross(a, b):
-    return [
-        _sub(_mul(a[1], b[2]), _mul(a[2], b[1])),
-        _sub(_mul(a[2], b[0]), _mul(a[0], b[2])),
-        _sub(_mul(a[0], b[1]), _mul(a[1], b[0])),
-    ]
-
-
-def _as_consts(x):
-    """Nested Python floats for a concrete leaf (enables constant folding), the traced array itself otherwise."""
-    if isinstance(x, jax.core.Tracer):
-        return x
-    return np.asarray(x, dtype=np.float64).tolist()
-
-
-def _quat_from_rows(r):
-    """Unit quaternion (w, x, y, z), ``w >= 0``, of a rotation matrix given as 3x3 nested arrays (any batch).
-
-    Shepperd's method: the branch of the largest of ``4w^2, 4x^2, 4y^2, 4z^2`` (always >= 1), selected with
-    ``jnp.where`` on safe operands, so both the value and the gradient are finite for every rotation
-    (identity, 180 degree turns, ...).
-    """
-    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = r
-    t0 = 1.0 + r00 + r11 + r22
-    t1 = 1.0 + r00 - r11 - r22
-    t2 = 1.0 - r00 + r11 - r22
-    t3 = 1.0 - r00 - r11 + r22
-    b0 = (t0, r21 - r12, r02 - r20, r10 - r01)
-    b1 = (r21 - r12, t1, r01 + r10, r02 + r20)
-    b2 = (r02 - r20, r01 + r10, t2, r12 + r21)
-    b3 = (r10 - r01, r02 + r20, r12 + r21, t3)
-    c0 = (t0 >= t1) & (t0 >= t2) & (t0 >= t3)
-    c1 = (t1 >= t2) & (t1 >= t3)
-    c2 = t2 >= t3
-
-    def sel(x0, x1, x2, x3):
-        return jnp.where(c0, x0, jnp.where(c1, x1, jnp.where(c2, x2, x3)))
-
-    t = sel(t0, t1, t2, t3)  # >= 1 wherever it is selected: rsqrt is safe
-    v = [sel(*xs) for xs in zip(b0, b1, b2, b3)]
-    scale = 0.5 * jax.lax.rsqrt(t)
-    scale = jnp.where(v[0] < 0.0, -scale, scale)  # w >= 0
-    return jnp.stack([x * scale for x in v], axis=-1)
-
-
-def _matrix_to_quat(m):
-    """Quaternion (..., 4) of rotation matrices (..., 3, 3) (see :func:`_quat_from_rows`)."""
-    m = jnp.asarray(m)
-    return _quat_from_rows([[m[..., i, j] for j in range(3)] for i in range(3)])
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -205,6 +73,17 @@ class SerialChain:
       joint_names: URDF names of the n moving joints, base to end.
       link_names: the child link of every moving joint, then the end link (the frames of :meth:`fk_all`).
       base_link, end_link: URDF link names of the base frame and of the end frame.
+
+    Dynamics (:mod:`impedax.dynamics`; body i is joint i's child link with everything lumped into it, see
+    :func:`from_urdf`), in joint i's z-axis-aligned frame ``F_i`` (the child link frame rotated by
+    ``link_rot[i]``: ``v_F = link_rot[i] @ v_link``):
+      mass: (n,) [kg]; com: (n, 3) centre of mass [m]; inertia: (n, 3, 3) about the centre of mass [kg m^2].
+      damping: (n,) viscous damping [Nm s/rad or N s/m], friction: (n,) [Nm or N]: the URDF's
+        ``<dynamics damping friction>``, exposed, not part of :meth:`bias` (add ``-damping * dq`` yourself).
+      gravity_vector: (3,) [m/s^2] in the base frame (default 9.81 down the URDF root's z axis; set it with
+        :meth:`with_gravity`).
+      has_inertials: whether any link of the bodies has an ``<inertial>``; when False the dynamics methods
+        raise and :meth:`measure` leaves ``mass_matrix`` and ``bias`` None.
     """
 
     rot: Array
@@ -214,11 +93,18 @@ class SerialChain:
     q_max: Array
     dq_max: Array
     tau_max: Array
+    mass: Array = None
+    com: Array = None
+    inertia: Array = None
+    damping: Array = None
+    friction: Array = None
+    gravity_vector: Array = None
     joint_types: tuple = ()
     joint_names: tuple = ()
     link_names: tuple = ()
     base_link: str = ""
     end_link: str = ""
+    has_inertials: bool = False
 
     # ---- properties -----------------------------------------------------------------------------------------
     @property
@@ -236,6 +122,15 @@ class SerialChain:
 
     def replace(self, **changes) -> "SerialChain":
         return dataclasses.replace(self, **changes)
+
+    def with_gravity(self, gravity) -> "SerialChain":
+        """The same chain with the gravity vector ``gravity`` (3,) [m/s^2] in the base frame (zeros: none)."""
+        g = gravity if isinstance(gravity, jax.core.Tracer) else np.asarray(gravity, np.dtype(self.dtype))
+        if jnp.shape(g) != (3,):
+            raise ValueError(f"gravity must be a 3-vector in the base frame [m/s^2], got shape {jnp.shape(g)}")
+        if not isinstance(g, jax.core.Tracer) and not np.all(np.isfinite(g)):
+            raise ValueError(f"gravity must be finite, got {g.tolist()}")
+        return self.replace(gravity_vector=g)
 
     # ---- tool offset ----------------------------------------------------------------------------------------
     def with_end_offset(self, xyz=(0.0, 0.0, 0.0), quat_wxyz=(1.0, 0.0, 0.0, 0.0)) -> "SerialChain":
@@ -404,19 +299,44 @@ class SerialChain:
         p, rows, jac, _ = self._forward(q, jacobian=True)
         return p, _quat_from_rows(rows), jac
 
-    def measure(self, q, dq) -> Measurement:
-        """A :class:`impedax.types.Measurement` (pose and Jacobian of the end link; ``mass_matrix`` and
-        ``bias`` None) at joint positions ``q`` and velocities ``dq`` (both (..., n))."""
+    def measure(self, q, dq, dynamics: Optional[bool] = None) -> Measurement:
+        """A :class:`impedax.types.Measurement` at joint positions ``q`` and velocities ``dq`` (both (..., n)):
+        pose and Jacobian of the end link and, when the chain has inertials (``dynamics=None``, the default)
+        or ``dynamics=True``, ``mass_matrix`` (:meth:`mass_matrix`) and ``bias`` (:meth:`bias`); else those
+        two are None. ``dynamics=True`` on a chain without inertials raises."""
         position, orientation, jac = self.fk_jacobian(q)
         dtype = position.dtype
+        mass = bias = None
+        if dynamics or (dynamics is None and self.has_inertials):
+            mass, bias = dynamics_mod.mass_matrix_and_bias(self, jnp.asarray(q, dtype), jnp.asarray(dq, dtype))
         return Measurement(q=jnp.asarray(q, dtype), dq=jnp.asarray(dq, dtype), position=position,
-                           orientation=orientation, jacobian=jac)
+                           orientation=orientation, jacobian=jac, mass_matrix=mass, bias=bias)
+
+    # ---- dynamics (impedax.dynamics) ------------------------------------------------------------------------
+    def mass_matrix(self, q):
+        """Joint-space inertia matrix ``M(q)`` (..., n, n) [kg m^2, kg m, kg] (CRBA), symmetric positive definite
+        when every joint moves some mass."""
+        return dynamics_mod.mass_matrix(self, q)
+
+    def bias(self, q, dq):
+        """``C(q, dq) dq + g(q)`` (..., n) [Nm or N]: Coriolis, centrifugal and gravity torques (RNEA, zero
+        acceleration; MuJoCo's ``qfrc_bias``). Joint damping and friction are not included."""
+        return dynamics_mod.bias(self, q, dq)
+
+    def gravity(self, q):
+        """Gravity torques ``g(q)`` (..., n) [Nm or N] (the torques that hold the chain still)."""
+        return dynamics_mod.gravity(self, q)
+
+    def inverse_dynamics(self, q, dq, ddq):
+        """``M(q) ddq + C(q, dq) dq + g(q)`` (..., n) [Nm or N] (RNEA)."""
+        return dynamics_mod.inverse_dynamics(self, q, dq, ddq)
 
 
 jax.tree_util.register_dataclass(
     SerialChain,
-    data_fields=["rot", "trans", "link_rot", "q_min", "q_max", "dq_max", "tau_max"],
-    meta_fields=["joint_types", "joint_names", "link_names", "base_link", "end_link"],
+    data_fields=["rot", "trans", "link_rot", "q_min", "q_max", "dq_max", "tau_max", "mass", "com", "inertia",
+                 "damping", "friction", "gravity_vector"],
+    meta_fields=["joint_types", "joint_names", "link_names", "base_link", "end_link", "has_inertials"],
 )
 
 
@@ -434,60 +354,27 @@ def _jnp_quat_matrix(q):
 # --------------------------------------------------------------------------------------------------------------
 
 
-def _read_urdf(src) -> tuple[bytes, str]:
-    if isinstance(src, bytes):
-        return src, "<string>"
-    if isinstance(src, os.PathLike) or (isinstance(src, str) and not src.lstrip().startswith("<")):
-        path = Path(src)
-        if not path.is_file():
-            raise ValueError(f"URDF file {str(src)!r} not found (pass a file path or the URDF XML text)")
-        return path.read_bytes(), str(path)
-    if isinstance(src, str):
-        return src.encode("utf-8"), "<string>"
-    raise TypeError(f"from_urdf expects a path or the URDF text, got {type(src).__name__}")
-
-
-def _parse_urdf(data: bytes, source: str):
-    import xml.etree.ElementTree as ET
-
-    try:
-        root_tag = ET.fromstring(data).tag
-    except ET.ParseError as e:
-        raise ValueError(f"cannot parse URDF {source}: invalid XML: {e}") from e
-    if root_tag != "robot":
-        raise ValueError(f"cannot parse URDF {source}: the root element is <{root_tag}>, not <robot>")
-    try:  # lazy: torch is imported here, never by `import impedax.kinematics`
-        from pytorch_kinematics.urdf_parser_py.urdf import URDF
-        from pytorch_kinematics.urdf_parser_py.xml_reflection import core
-    except ImportError as e:  # pragma: no cover
-        raise ImportError("from_urdf needs pytorch-kinematics: pip install 'impedax[urdf]'") from e
-    old = core.on_error
-    core.on_error = lambda message: None  # unknown tags (<mujoco>, <gazebo>, ...) are fine
-    try:
-        return URDF.from_xml_string(data)
-    except Exception as e:
-        raise ValueError(f"cannot parse URDF {source}: {type(e).__name__}: {e}") from e
-    finally:
-        core.on_error = old
-
-
-def _origin(joint):
-    o = joint.origin
-    xyz = np.zeros(3) if o is None or o.xyz is None else np.asarray(o.xyz, dtype=np.float64)
-    rpy = np.zeros(3) if o is None or o.rpy is None else np.asarray(o.rpy, dtype=np.float64)
-    return _rpy_matrix(rpy), xyz
-
-
 def from_urdf(path_or_string, end_link: str, base_link: Optional[str] = None, *, dtype=None) -> SerialChain:
     """Parse a URDF (file path or XML text) and return the :class:`SerialChain` ``base_link -> end_link``.
 
     The URDF may be a branched tree (an arm with a hand and fingers, sensors, ...): only the path from
     ``base_link`` up to ``end_link`` must be a chain, which it always is in a valid URDF tree. Fixed joints on
-    the path are folded into the constant transforms; joints off the path are ignored. ``base_link`` defaults
-    to the root of the tree that holds ``end_link``. Joint types: revolute, continuous (a revolute joint
-    without position limits), prismatic, fixed. An omitted ``<axis>`` is (1, 0, 0) and an omitted
-    ``<origin>`` the identity, as the URDF specification says; axes are normalised. Mimic tags are ignored
-    (a mimic joint on the path counts as an independent joint).
+    the path are folded into the constant transforms; joints off the path are not degrees of freedom of the
+    chain. ``base_link`` defaults to the root of the tree that holds ``end_link``. Joint types: revolute,
+    continuous (a revolute joint without position limits), prismatic, fixed. An omitted ``<axis>`` is
+    (1, 0, 0) and an omitted ``<origin>`` the identity, as the URDF specification says; axes are normalised.
+    Mimic tags are ignored (a mimic joint on the path counts as an independent joint).
+
+    Inertia (for the dynamics): body i lumps the ``<inertial>`` of joint i's child link and of every link
+    below it up to the next joint of the chain: links fixed to it, and subtrees that leave the chain (a
+    gripper's fingers, the rest of an arm beyond ``end_link``), those taken at zero joint positions (locked).
+    Links before the first joint sit on the base and do not count. The gravity vector defaults to
+    ``(0, 0, -9.81)`` of the URDF's root link expressed in ``base_link`` (joints between them at zero).
+
+    Parsing (:mod:`impedax.urdf`): only links' inertials and joints are read; ``<visual>``, ``<collision>``,
+    ``<transmission>``, ``<gazebo>`` and unknown tags are skipped unread, so junk inside them is harmless; a
+    malformed element that matters (a joint's origin, axis, limit, dynamics, a link's inertial) is an error
+    naming the element and the attribute.
 
     Args:
       path_or_string: a path (str or PathLike) to a ``.urdf`` file, or the URDF XML text (str or bytes).
@@ -496,98 +383,12 @@ def from_urdf(path_or_string, end_link: str, base_link: Optional[str] = None, *,
       dtype: floating dtype of the constants (default: JAX's default float, float64 with ``jax_enable_x64``).
 
     Raises:
-      ValueError: the URDF cannot be read or parsed, a link does not exist, ``base_link`` is not an ancestor
-        of ``end_link``, or a joint on the path is of an unsupported type (floating, planar) or has a zero axis.
+      ValueError: the URDF cannot be read or parsed (:class:`impedax.urdf.URDFError`), a link does not exist,
+        ``base_link`` is not an ancestor of ``end_link``, or a joint on the path is of an unsupported type
+        (floating, planar) or has a zero axis.
     """
-    data, source = _read_urdf(path_or_string)
-    robot = _parse_urdf(data, source)
-    links = robot.link_map
-    for role, name in (("end_link", end_link), ("base_link", base_link)):
-        if name is not None and name not in links:
-            known = ", ".join(repr(n) for n in list(links)[:40])
-            raise ValueError(f"{role} {name!r} is not a link of the URDF {source} (links: {known})")
-
-    parent_joint = {}
-    for j in robot.joints:
-        for ln in (j.parent, j.child):
-            if ln not in links:
-                raise ValueError(f"URDF {source}: joint {j.name!r} refers to link {ln!r}, which is not defined")
-        if j.child in parent_joint:
-            raise ValueError(f"URDF {source}: link {j.child!r} is the child of two joints "
-                             f"({parent_joint[j.child].name!r} and {j.name!r}); a URDF must be a tree")
-        parent_joint[j.child] = j
-
-    path, link, seen = [], end_link, set()
-    while link != base_link:
-        if link in seen:
-            raise ValueError(f"URDF {source}: the joints above link {link!r} form a cycle")
-        seen.add(link)
-        j = parent_joint.get(link)
-        if j is None:
-            if base_link is None:
-                break
-            raise ValueError(f"base_link {base_link!r} is not an ancestor of end_link {end_link!r} in the URDF "
-                             f"{source} (going up from {end_link!r} reaches the root {link!r})")
-        path.append(j)
-        link = j.parent
-    base = link
-    path.reverse()
-
-    rots, transs, link_rots = [], [], []
-    types, names, child_links = [], [], []
-    q_min, q_max, dq_max, tau_max = [], [], [], []
-    r_acc, t_acc = np.eye(3), np.zeros(3)
-    for j in path:
-        jt = j.type
-        if jt not in _SUPPORTED:
-            raise ValueError(f"joint {j.name!r} (link {j.parent!r} -> link {j.child!r}) has type {jt!r}, which is "
-                             f"not supported (supported: {', '.join(_SUPPORTED)})")
-        ro, to = _origin(j)
-        t_acc = t_acc + r_acc @ to
-        r_acc = r_acc @ ro
-        if jt == "fixed":
-            continue
-        axis = np.array([1.0, 0.0, 0.0]) if j.axis is None else np.asarray(j.axis, dtype=np.float64)
-        norm = np.linalg.norm(axis)
-        if not np.isfinite(norm) or norm < 1e-12:
-            raise ValueError(f"joint {j.name!r} (link {j.parent!r} -> link {j.child!r}) has a zero axis {axis.tolist()}")
-        a = _z_to(axis / norm)
-        rots.append(r_acc @ a)
-        transs.append(t_acc)
-        link_rots.append(a.T)
-        r_acc, t_acc = a.T, np.zeros(3)
-        types.append("prismatic" if jt == "prismatic" else "revolute")
-        names.append(j.name)
-        child_links.append(j.child)
-        lim = j.limit
-        if jt == "continuous" or lim is None:
-            lo, hi = -np.inf, np.inf
-        else:
-            lo = -np.inf if lim.lower is None else float(lim.lower)
-            hi = np.inf if lim.upper is None else float(lim.upper)
-        q_min.append(lo)
-        q_max.append(hi)
-        dq_max.append(np.inf if lim is None or lim.velocity is None else float(lim.velocity))
-        tau_max.append(np.inf if lim is None or lim.effort is None else float(lim.effort))
-    rots.append(r_acc)
-    transs.append(t_acc)
-
+    fields = _urdf_chain.build(urdf.parse(path_or_string), end_link, base_link)
     dt = np.dtype(jax.dtypes.canonicalize_dtype(dtype if dtype is not None else jnp.result_type(float)))
     if not np.issubdtype(dt, np.floating):
         raise ValueError(f"dtype must be a floating dtype, got {dt}")
-    arr = lambda x, shape: np.asarray(x, dtype=np.float64).reshape(shape).astype(dt)  # noqa: E731
-    n = len(types)
-    return SerialChain(
-        rot=arr(_snap(np.stack(rots), ones=True), (n + 1, 3, 3)),
-        trans=arr(_snap(np.stack(transs), ones=False), (n + 1, 3)),
-        link_rot=arr(_snap(np.array(link_rots), ones=True) if n else np.zeros((0, 3, 3)), (n, 3, 3)),
-        q_min=arr(q_min, (n,)),
-        q_max=arr(q_max, (n,)),
-        dq_max=arr(dq_max, (n,)),
-        tau_max=arr(tau_max, (n,)),
-        joint_types=tuple(types),
-        joint_names=tuple(names),
-        link_names=tuple(child_links) + (end_link,),
-        base_link=base,
-        end_link=end_link,
-    )
+    return SerialChain(**{k: v.astype(dt) if isinstance(v, np.ndarray) else v for k, v in fields.items()})

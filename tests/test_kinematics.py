@@ -489,13 +489,15 @@ def test_measure_vmap_and_batch():
     dq = jnp.asarray(np.random.default_rng(8).normal(size=(6, 7)))
     single = [chain.measure(q[i], dq[i]) for i in range(3)]
     assert isinstance(single[0], Measurement)
-    assert single[0].mass_matrix is None and single[0].bias is None
+    assert single[0].mass_matrix.shape == (7, 7) and single[0].bias.shape == (7,)  # the URDF has inertials
+    kin = chain.measure(q[0], dq[0], dynamics=False)
+    assert kin.mass_matrix is None and kin.bias is None
     assert single[0].jacobian.shape == (6, 7) and single[0].orientation.shape == (4,)
     vm = jax.jit(jax.vmap(chain.measure))(q, dq)
     batched = chain.measure(q, dq)
     nested = chain.measure(q.reshape(2, 3, 7), dq.reshape(2, 3, 7))
     assert nested.jacobian.shape == (2, 3, 6, 7)
-    for name in ("q", "dq", "position", "orientation", "jacobian"):
+    for name in ("q", "dq", "position", "orientation", "jacobian", "mass_matrix", "bias"):
         for i in range(3):
             np.testing.assert_allclose(getattr(vm, name)[i], getattr(single[i], name), atol=1e-13)
         np.testing.assert_allclose(getattr(batched, name), getattr(vm, name), atol=1e-13)
@@ -518,7 +520,7 @@ def test_vmap_chain_as_argument():
 def test_pytree():
     chain = chain_of("panda")
     leaves, treedef = jax.tree_util.tree_flatten(chain)
-    assert len(leaves) == 7 and all(isinstance(x, np.ndarray) for x in leaves)
+    assert len(leaves) == 13 and all(isinstance(x, np.ndarray) for x in leaves)
     back = jax.tree_util.tree_unflatten(treedef, leaves)
     assert isinstance(back, SerialChain) and back.joint_names == chain.joint_names
     # same structure, different numbers: no recompilation needed, results follow the numbers
@@ -673,16 +675,19 @@ def test_errors_not_a_tree():
         from_urdf(_urdf(("j1", "a", "zz")), "a")
 
 
-def test_measure_compiles_to_straight_line_code():
-    """The 1 kHz path: measure jitted is loop-free straight-line code of a few hundred flops."""
-    f = jax.jit(chain_of("panda", jnp.float32).measure)
+@pytest.mark.parametrize("dynamics,max_flops", [(False, 2000), (True, 6000)])
+def test_measure_compiles_to_straight_line_code(dynamics, max_flops):
+    """The 1 kHz path: measure jitted is loop-free straight-line code of a few hundred flops (kinematics) or a
+    few thousand (with the mass matrix and the bias)."""
+    chain = chain_of("panda", jnp.float32)
+    f = jax.jit(lambda q, dq: chain.measure(q, dq, dynamics=dynamics))
     q = jnp.zeros(7, jnp.float32)
     compiled = f.lower(q, q).compile()
     hlo = compiled.as_text()
     assert " while(" not in hlo and " call(" not in hlo and "custom-call" not in hlo
     cost = compiled.cost_analysis()
     cost = cost[0] if isinstance(cost, (list, tuple)) else cost
-    assert 0 < cost["flops"] < 2000, cost["flops"]
+    assert 0 < cost["flops"] < max_flops, cost["flops"]
 
 
 # ------------------------------------------------------------------------------------------------------------
