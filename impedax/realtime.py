@@ -38,6 +38,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import impedax as ix
+from impedax import schema
 from impedax.config import ControllerConfig
 from impedax.types import Command, ControllerState, Measurement, StepInfo
 from impedax.validation import validate
@@ -96,35 +97,27 @@ class Layout:
         return jnp.concatenate([jnp.ravel(getattr(obj, name)) for name, _ in self.fields])
 
 
+def _from_schema(cls, n: int, include=lambda f: f.required) -> Layout:
+    """The layout of ``cls`` for ``n`` joints: the schema's fields in order, those ``include`` accepts."""
+    return Layout(cls, tuple((f.name, f.shape_for(n)) for f in schema.fields(cls) if include(f)))
+
+
 def state_layout(n: int) -> Layout:
-    return Layout(ControllerState, (("position", (3,)), ("orientation", (4,)), ("stiffness", (6,)),
-                                    ("damping", (6,)), ("nullspace_stiffness", ()), ("nullspace_damping", ()),
-                                    ("nullspace_q", (n,)), ("wrench", (6,)), ("tau", (n,))))
+    return _from_schema(ControllerState, n)
 
 
 def measurement_layout(config: ControllerConfig) -> Layout:
-    n = config.n_joints
-    f = [("q", (n,)), ("dq", (n,)), ("position", (3,)), ("orientation", (4,)), ("jacobian", (6, n))]
-    if config.nullspace == "dynamic":
-        f.append(("mass_matrix", (n, n)))
-    if config.compensate_bias:
-        f.append(("bias", (n,)))
-    return Layout(Measurement, tuple(f))
+    used = {"mass_matrix": config.nullspace == "dynamic", "bias": config.compensate_bias}
+    return _from_schema(Measurement, config.n_joints, lambda f: f.required or used[f.name])
 
 
 def command_layout(n: int, explicit_damping: bool = False, explicit_nullspace_damping: bool = False) -> Layout:
-    f = [("position", (3,)), ("orientation", (4,)), ("stiffness", (6,)), ("nullspace_stiffness", ()),
-         ("damping_factors", (6,)), ("nullspace_damping_factor", ()), ("nullspace_q", (n,)), ("wrench", (6,))]
-    if explicit_damping:
-        f.append(("damping", (6,)))
-    if explicit_nullspace_damping:
-        f.append(("nullspace_damping", ()))
-    return Layout(Command, tuple(f))
+    used = {"damping": explicit_damping, "nullspace_damping": explicit_nullspace_damping}
+    return _from_schema(Command, n, lambda f: f.required or used[f.name])
 
 
 def info_layout(n: int) -> Layout:
-    return Layout(StepInfo, (("pose_error", (6,)), ("tau_task", (n,)), ("tau_nullspace", (n,)),
-                             ("tau_wrench", (n,)), ("tau_desired", (n,)), ("tau_bias", (n,))))
+    return _from_schema(StepInfo, n, lambda f: True)
 
 
 class RealtimeController:
@@ -166,9 +159,10 @@ class RealtimeController:
         if chain is not None:
             if chain.n_joints != n:
                 raise ValueError(f"chain has {chain.n_joints} joints but ControllerConfig.n_joints={n}")
-            if config.nullspace == "dynamic" or config.compensate_bias:
-                raise ValueError("a kinematic chain gives no mass matrix or bias: use nullspace != 'dynamic' and "
-                                 "compensate_bias=False, or pass full measurements")
+            if (config.nullspace == "dynamic" or config.compensate_bias) and not getattr(chain, "has_inertials", False):
+                raise ValueError("this chain gives no mass matrix or bias (chain.has_inertials is False: its URDF has "
+                                 "no <inertial>): use nullspace != 'dynamic' and compensate_bias=False, or pass full "
+                                 "measurements")
             self.measurement_layout = Layout(Measurement, (("q", (n,)), ("dq", (n,))))
         else:
             self.measurement_layout = measurement_layout(config)
@@ -189,7 +183,10 @@ class RealtimeController:
 
     @classmethod
     def from_chain(cls, chain, config: ControllerConfig, command: Command, **kwargs) -> "RealtimeController":
-        """A controller whose executable includes ``chain.measure(q, dq)`` (URDF arms): use :meth:`step_joints`."""
+        """A controller whose executable includes ``chain.measure(q, dq)`` (URDF arms): use :meth:`step_joints`.
+
+        With ``nullspace="dynamic"`` or ``compensate_bias=True`` the chain's mass matrix and bias (CRBA, RNEA:
+        :mod:`impedax.dynamics`) are compiled into the same executable; the chain needs inertials."""
         return cls(config, command, chain=chain, **kwargs)
 
     # ------------------------------------------------------------------------------------------ compile
@@ -204,6 +201,9 @@ class RealtimeController:
             cmd = cl.unpack(cmd_vec)
             if chain is not None:
                 meas = chain.measure(meas_vec[:n], meas_vec[n:])
+                meas = dataclasses.replace(  # only what the law uses (the rest is not computed)
+                    meas, mass_matrix=meas.mass_matrix if config.nullspace == "dynamic" else None,
+                    bias=meas.bias if config.compensate_bias else None)
             else:
                 meas = ml.unpack(meas_vec)
             tau, new_state, info = ix.step(config, state, meas, cmd)

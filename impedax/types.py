@@ -17,7 +17,9 @@ from typing import Any, Optional
 import jax.numpy as jnp
 import numpy as np
 
+from impedax import schema
 from impedax._struct import pytree_dataclass
+from impedax.validation import to_array, validate_command, validate_measurement
 
 Array = Any
 
@@ -25,26 +27,18 @@ Array = Any
 DEFAULT_STIFFNESS = (500.0, 500.0, 500.0, 50.0, 50.0, 50.0)
 
 
-def _arr(x, dtype=None):
-    return None if x is None else jnp.asarray(x, dtype=dtype)
+def _documented(cls):
+    """Append the schema's ``Attributes:`` section to the class docstring (one source for shapes and units)."""
+    cls.__doc__ = (cls.__doc__ or "").rstrip() + "\n" + schema.attributes_doc(cls)
+    return cls
 
 
+@_documented
 @pytree_dataclass
 class Command:
     """What the user asks for; the controller low-pass filters every target in it.
 
-    Attributes:
-      position: (3,) reference position of the end-effector in the root frame [m].
-      orientation: (4,) reference orientation, quaternion (w, x, y, z), root frame.
-      stiffness: (6,) Cartesian stiffness diagonal [N/m x3, Nm/rad x3], root-frame axes (or end-effector
-        axes with ``ControllerConfig(stiffness_frame="end_effector")``).
-      nullspace_stiffness: () joint stiffness of the nullspace task [Nm/rad].
-      damping_factors: (6,) damping ratios zeta: ``D_i = zeta_i * 2 sqrt(K_i)`` [-].
-      nullspace_damping_factor: () ``d_ns = zeta_ns * 2 sqrt(k_ns)`` [-].
-      nullspace_q: (n,) nullspace joint target [rad].
-      wrench: (6,) commanded wrench at the end-effector [N x3, Nm x3], root frame (or end-effector frame).
-      damping: optional (6,) explicit Cartesian damping [Ns/m x3, Nms/rad x3]; replaces the factor rule.
-      nullspace_damping: optional () explicit nullspace damping [Nms/rad]; replaces the factor rule.
+    (The Attributes section below is generated from :data:`impedax.schema.COMMAND`.)
     """
 
     position: Array
@@ -75,30 +69,33 @@ class Command:
     ) -> "Command":
         """Build a validated command from array-likes; scalars broadcast (``damping_factors=1.0``).
 
-        Raises ``ValueError`` naming the field for wrong shapes, NaN/inf, negative gains or a zero quaternion.
+        Raises ``ValueError`` naming the field for wrong shapes, NaN/inf, negative gains or a zero quaternion,
+        :class:`impedax.validation.InputTypeError` for strings, complex numbers and other non-numbers.
         """
-        from impedax.validation import validate_command
-
         dtype = dtype or jnp.result_type(float)
+        arr = lambda name, x: to_array("Command", name, x, dtype)  # noqa: E731
+        position, orientation, nullspace_q = (arr(k, x) for k, x in (
+            ("position", position), ("orientation", orientation), ("nullspace_q", nullspace_q)))
         n = np.shape(nullspace_q)[-1] if np.ndim(nullspace_q) else None
         batch = np.shape(position)[:-1]
 
         def full(name, x, shape):
+            x = arr(name, x)
             if x is None:
                 return None
             try:
-                return jnp.broadcast_to(jnp.asarray(x, dtype), shape)
+                return jnp.broadcast_to(x, shape)
             except (ValueError, TypeError) as e:
                 raise ValueError(f"Command.{name}: cannot broadcast shape {np.shape(x)} to {shape}") from e
 
         cmd = cls(
-            position=_arr(position, dtype),
-            orientation=_arr(orientation, dtype),
+            position=position,
+            orientation=orientation,
             stiffness=full("stiffness", stiffness, batch + (6,)),
             nullspace_stiffness=full("nullspace_stiffness", nullspace_stiffness, batch),
             damping_factors=full("damping_factors", damping_factors, batch + (6,)),
             nullspace_damping_factor=full("nullspace_damping_factor", nullspace_damping_factor, batch),
-            nullspace_q=_arr(nullspace_q, dtype),
+            nullspace_q=nullspace_q,
             wrench=full("wrench", 0.0 if wrench is None else wrench, batch + (6,)),
             damping=full("damping", damping, batch + (6,)),
             nullspace_damping=full("nullspace_damping", nullspace_damping, batch),
@@ -112,17 +109,12 @@ class Command:
         return cls.create(measurement.position, measurement.orientation, measurement.q, **kwargs)
 
 
+@_documented
 @pytree_dataclass
 class Measurement:
     """The robot's state as the controller needs it, all in the root frame.
 
-    Attributes:
-      q, dq: (n,) joint positions [rad or m] and velocities [rad/s or m/s].
-      position: (3,) end-effector position [m].
-      orientation: (4,) end-effector orientation (w, x, y, z).
-      jacobian: (6, n) geometric Jacobian at the end-effector origin, translation rows first.
-      mass_matrix: optional (n, n) joint-space inertia [kg m^2], for ``nullspace="dynamic"``.
-      bias: optional (n,) gravity + Coriolis torques [Nm] (MuJoCo's ``qfrc_bias``), for bias compensation.
+    (Attributes: from :data:`impedax.schema.MEASUREMENT`.)
     """
 
     q: Array
@@ -135,26 +127,24 @@ class Measurement:
 
     @classmethod
     def create(cls, q, dq, position, orientation, jacobian, mass_matrix=None, bias=None, dtype=None) -> "Measurement":
-        """Build a validated measurement from array-likes (``ValueError`` naming the field on bad input)."""
-        from impedax.validation import validate_measurement
+        """Build a validated measurement from array-likes (``ValueError`` naming the field on bad input).
 
+        Also checks that ``mass_matrix`` is symmetric positive definite.
+        """
         dtype = dtype or jnp.result_type(float)
-        m = cls(*(_arr(x, dtype) for x in (q, dq, position, orientation, jacobian, mass_matrix, bias)))
+        vals = dict(q=q, dq=dq, position=position, orientation=orientation, jacobian=jacobian,
+                    mass_matrix=mass_matrix, bias=bias)
+        m = cls(**{k: to_array("Measurement", k, x, dtype) for k, x in vals.items()})
         validate_measurement(m)
         return m
 
 
+@_documented
 @pytree_dataclass
 class ControllerState:
     """Everything the controller carries between steps (the filtered targets and the rate limiter's memory).
 
-    Attributes:
-      position, orientation: filtered reference pose (3,), (4,) unit quaternion (w, x, y, z).
-      stiffness, damping: filtered Cartesian K and D diagonals (6,).
-      nullspace_stiffness, nullspace_damping: filtered k_ns, d_ns ().
-      nullspace_q: filtered nullspace target (n,).
-      wrench: filtered commanded wrench (6,).
-      tau: the last commanded torque before bias compensation (n,) [Nm], the rate limiter's memory.
+    :func:`impedax.step` never stores a non-finite value in it. (Attributes: from :data:`impedax.schema.STATE`.)
     """
 
     position: Array
@@ -168,17 +158,16 @@ class ControllerState:
     tau: Array
 
 
+@_documented
 @pytree_dataclass
 class StepInfo:
-    """Diagnostics of one control step (root frame, Nm for torques).
+    """Diagnostics of one control step (root frame, Nm for torques), with the step's fault flags.
 
-    Attributes:
-      pose_error: (6,) current minus reference: position error [m], rotation vector of ``R R_d^T`` [rad].
-      tau_task: (n,) Cartesian impedance torque ``J^T (-K e - D J dq)``.
-      tau_nullspace: (n,) projected joint impedance torque.
-      tau_wrench: (n,) ``J^T F``.
-      tau_desired: (n,) their sum, before the rate limiter.
-      tau_bias: (n,) the bias compensation added after the rate limiter (zeros when off).
+    The flags are booleans with the batch shape (``()`` for one robot). ``fault`` (any flag; ``ok`` is its
+    negation) means the torque was not the control law's: it was ramped towards zero (measurement or numeric
+    fault) or computed from the last valid targets (command fault). See ``docs/GUIDE.md`` ("Bad input and
+    faults"). (Attributes: from :data:`impedax.schema.INFO`; the flags default to ``None`` only so that code
+    building a ``StepInfo`` by hand keeps working.)
     """
 
     pose_error: Array
@@ -187,13 +176,17 @@ class StepInfo:
     tau_wrench: Array
     tau_desired: Array
     tau_bias: Array
+    measurement_fault: Array = None
+    command_fault: Array = None
+    state_fault: Array = None
+    numeric_fault: Array = None
+    fault: Array = None
+
+    @property
+    def ok(self):
+        """``True`` where the step had no fault (the torque is the control law's): ``~fault``."""
+        return ~self.fault
 
 
-#: Rank of each field of a single robot's pytree (anything more is a batch axis).
-CORE_NDIM = {
-    Command: dict(position=1, orientation=1, stiffness=1, nullspace_stiffness=0, damping_factors=1,
-                  nullspace_damping_factor=0, nullspace_q=1, wrench=1, damping=1, nullspace_damping=0),
-    Measurement: dict(q=1, dq=1, position=1, orientation=1, jacobian=2, mass_matrix=2, bias=1),
-    ControllerState: dict(position=1, orientation=1, stiffness=1, damping=1, nullspace_stiffness=0,
-                          nullspace_damping=0, nullspace_q=1, wrench=1, tau=1),
-}
+#: Rank of each field of a single robot's pytree (anything more is a batch axis), from :mod:`impedax.schema`.
+CORE_NDIM = {cls: schema.core_ndim(cls) for cls in (Command, Measurement, ControllerState, StepInfo)}
