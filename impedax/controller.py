@@ -5,6 +5,10 @@
 One step, in the reference library's order: filter the targets (nullspace target, gains, pose, wrench),
 saturate the filtered values, compute the pose error and the three torques, rate-limit their sum,
 then add the optional bias compensation.
+
+Bad input: :func:`step` checks every shape against the config on every call (static: free under ``jit``)
+and, inside the compiled step, flags invalid values per input group and substitutes safe ones, so the
+torque stays finite and the state never holds a NaN (the rule and its reasons: :mod:`impedax.faults`).
 """
 
 from __future__ import annotations
@@ -14,13 +18,14 @@ from typing import Optional
 import jax
 import jax.numpy as jnp
 
+from impedax import faults
 from impedax import filters as flt
 from impedax import nullspace as ns
 from impedax import orientation as ori
 from impedax.config import ControllerConfig
 from impedax.filters import FilterParams
 from impedax.types import CORE_NDIM, Command, ControllerState, Measurement, StepInfo
-from impedax.validation import validate
+from impedax.validation import check_step_inputs, validate
 
 _SQRT_FLOOR = 1e-12
 
@@ -74,6 +79,10 @@ def init(config: ControllerConfig, command: Command, current: Optional[Command] 
     validate(config, command=command)
     if current is not None:
         validate(config, command=current)
+    return _initial_state(config, start)
+
+
+def _initial_state(config: ControllerConfig, start: Command) -> ControllerState:
     d, d_ns = _damping_targets(start)
     dtype = jnp.result_type(start.position)
     batch = jnp.shape(start.position)[:-1]
@@ -130,7 +139,20 @@ def _in_frame(rot, diag, vec):
 
 def _step_single(config: ControllerConfig, state: ControllerState, m: Measurement, command: Command,
                  filters: Optional[FilterParams]):
-    state = saturate_gains(config, filter_targets(config, state, command, filters))
+    # fault flags per input group, and finite stand-ins for faulty inputs before any arithmetic on them
+    # (the "double where": no NaN reaches the derivatives of the branch not taken; see impedax.faults)
+    f_cmd = faults.command_fault(command, filters)
+    f_state = faults.state_fault(state)
+    f_meas = faults.measurement_fault(config, m)
+    command = faults.select(f_cmd, faults.fallback_command(command), command)
+    if filters is not None:
+        filters = faults.select(f_cmd, faults.fallback_filters(filters), filters)
+    state = faults.select(f_state, _initial_state(config, command), state)
+    m = faults.select(f_meas, faults.fallback_measurement(m, state), m)
+    # the filters move only when both the command and the measurement are valid
+    filtered = saturate_gains(config, filter_targets(config, state, command, filters))
+    state = faults.select(f_cmd | f_meas, state, filtered)
+
     jac = m.jacobian
     err = pose_error(m, state)
     twist = jac @ m.dq
@@ -149,6 +171,12 @@ def _step_single(config: ControllerConfig, state: ControllerState, m: Measuremen
                         exact_solver=config.exact_solver,
                         mass_matrix=m.mass_matrix)
     tau_desired = tau_task + tau_ns + tau_wrench
+    # measurement or numeric fault: the rate limiter ramps the torque towards zero
+    f_num = ~jnp.all(jnp.isfinite(tau_desired))
+    hold = f_meas | f_num
+    zero = jnp.zeros_like(tau_desired)
+    tau_task, tau_ns, tau_wrench, tau_desired = (jnp.where(hold, zero, t) for t in (tau_task, tau_ns, tau_wrench,
+                                                                                     tau_desired))
     tau = flt.rate_limit(state.tau, tau_desired, config.delta_tau_max)
     tau_bias = m.bias if config.compensate_bias else jnp.zeros_like(tau)
     out = tau + tau_bias
@@ -156,7 +184,8 @@ def _step_single(config: ControllerConfig, state: ControllerState, m: Measuremen
         lim = jnp.asarray(config.torque_limit, out.dtype)
         out = jnp.clip(out, -lim, lim)
     info = StepInfo(pose_error=err, tau_task=tau_task, tau_nullspace=tau_ns, tau_wrench=tau_wrench,
-                    tau_desired=tau_desired, tau_bias=tau_bias)
+                    tau_desired=tau_desired, tau_bias=tau_bias, measurement_fault=f_meas, command_fault=f_cmd,
+                    state_fault=f_state, numeric_fault=f_num & ~f_meas, fault=f_meas | f_cmd | f_state | f_num)
     return out, state.replace(tau=tau), info
 
 
@@ -164,7 +193,7 @@ def _axes(obj, nbatch: int):
     """vmap in_axes for one pytree dataclass: 0 for leaves with ``nbatch`` batch axes, None for unbatched."""
     if obj is None:
         return None
-    core = CORE_NDIM.get(type(obj))
+    core = CORE_NDIM.get(type(obj))  # from impedax.schema; FilterParams leaves are scalars
     fields = {}
     for name in obj.__dataclass_fields__:
         x = getattr(obj, name)
@@ -197,7 +226,16 @@ def step(config: ControllerConfig, state: ControllerState, measurement: Measurem
 
     Any leading batch shape on ``measurement.q`` is mapped over (``jax.vmap``); state and command leaves
     either carry the same batch shape or none (broadcast). Pure: works under jit/vmap/scan/grad/jacfwd.
+
+    Checks (every call; shapes are static, so free under ``jit``): every field's shape against
+    ``config.n_joints`` and the batch shape, required optional fields (``mass_matrix`` for "dynamic",
+    ``bias`` for ``compensate_bias``): ``ValueError`` naming the field, the expected and the given shape.
+    Values are not checked in Python; invalid values (NaN/inf, negative gains, zero quaternions) are
+    handled inside the step and flagged in ``info`` (``info.fault``, per group ``info.*_fault``): the
+    torque stays finite, nothing non-finite enters the state, and the controller recovers with the first
+    valid inputs (the rule: :mod:`impedax.faults`).
     """
+    check_step_inputs(config, state, measurement, command, filters)
     fn = lambda s, m, c, f: _step_single(config, s, m, c, f)  # noqa: E731
     for _ in range(jnp.ndim(measurement.q) - 1):
         fn = _vmap_level(fn)

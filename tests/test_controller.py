@@ -461,13 +461,13 @@ def test_bad_command_raises(kwargs, match):
 def test_bad_measurement_and_config_raise():
     good = dict(q=np.zeros(7), dq=np.zeros(7), position=np.zeros(3), orientation=[1, 0, 0, 0],
                 jacobian=np.zeros((6, 7)))
-    for field, bad, match in (("q", np.zeros(6), "Measurement.dq"), ("jacobian", np.zeros((7, 6)), "jacobian"),
+    for field, bad, match in (("q", np.zeros(6), r"Measurement.q: expected shape \(7,\)"), ("jacobian", np.zeros((7, 6)), "jacobian"),
                               ("dq", np.full(7, np.nan), "Measurement.dq contains NaN"),
                               ("orientation", [0, 0, 0, 0], "zero quaternion")):
         with pytest.raises(ValueError, match=match):
             ix.Measurement.create(**{**good, field: bad})
     m = ix.Measurement.create(**good)
-    with pytest.raises(ValueError, match="expected 6 joints"):
+    with pytest.raises(ValueError, match=r"expected shape \(6,\) \(n = 6 from ControllerConfig.n_joints\)"):
         ix.validate(ix.ControllerConfig(n_joints=6), measurement=m)
     with pytest.raises(ValueError, match="bias"):
         ix.validate(ix.ControllerConfig(n_joints=7, compensate_bias=True), measurement=m)
