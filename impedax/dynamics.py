@@ -26,6 +26,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from impedax._folding import _add, _as_consts, _cross, _dot, _mul, _neg, _sub
+
 Array = Any
 
 __all__ = ["body_parameters", "inverse_dynamics", "bias", "gravity", "mass_matrix", "mass_matrix_and_bias"]
@@ -47,33 +49,35 @@ def body_parameters(chain, dtype=None):
     return m, h, ibar
 
 
-# ---- small batched 3-vector helpers (leading axes broadcast) ------------------------------------------------
+# ---- 3-vectors and 3x3 matrices as lists of scalars (Python floats fold at trace time, see _folding) --------
+
+
+def _vadd(a, b):
+    return [_add(x, y) for x, y in zip(a, b)]
+
+
+def _vscale(s, v):
+    return [_mul(s, x) for x in v]
 
 
 def _mv(r, v):
-    """``R v`` for R (..., 3, 3), v (..., 3)."""
-    return (r * v[..., None, :]).sum(-1)
+    """``R v`` (R as rows)."""
+    return [_dot(r[i], v) for i in range(3)]
 
 
 def _mtv(r, v):
     """``R^T v``."""
-    return (r * v[..., :, None]).sum(-2)
-
-
-def _cross(a, b):
-    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
-    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
-    return jnp.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
+    return [_dot([r[0][j], r[1][j], r[2][j]], v) for j in range(3)]
 
 
 def _cross_z(v):
     """``v x e_z``."""
-    return jnp.stack([v[..., 1], -v[..., 0], jnp.zeros_like(v[..., 0])], axis=-1)
+    return [v[1], _neg(v[0]), 0.0]
 
 
 def _z_cross(v):
     """``e_z x v``."""
-    return jnp.stack([-v[..., 1], v[..., 0], jnp.zeros_like(v[..., 0])], axis=-1)
+    return [_neg(v[1]), v[0], 0.0]
 
 
 def _prepare(chain, *arrays):
@@ -81,74 +85,80 @@ def _prepare(chain, *arrays):
         raise ValueError(f"{chain!r} has no inertials: its URDF has no <inertial> on the links after "
                          f"{chain.base_link!r}, so it gives no dynamics (chain.has_inertials is False)")
     n = chain.n_joints
-    arrays = [None if a is None else jnp.asarray(a) for a in arrays]
-    q = arrays[0]
-    if q.ndim == 0 or q.shape[-1] != n:
-        raise ValueError(f"q must have shape (..., {n}) for the {n} joints {list(chain.joint_names)}, "
-                         f"got shape {q.shape}")
-    dtype = jnp.result_type(*[a.dtype for a in arrays if a is not None], chain.rot.dtype)
+    arrays = [jnp.asarray(a) for a in arrays]
+    for a in arrays:
+        if a.ndim == 0 or a.shape[-1] != n:
+            raise ValueError(f"joint arrays must have shape (..., {n}) for the {n} joints "
+                             f"{list(chain.joint_names)}, got shape {a.shape}")
+    dtype = jnp.result_type(*[a.dtype for a in arrays], chain.rot.dtype)
     if not jnp.issubdtype(dtype, jnp.floating):
         dtype = jnp.result_type(float)
-    batch = jnp.broadcast_shapes(*[a.shape[:-1] for a in arrays if a is not None])
-    out = []
-    for a in arrays:
-        if a is not None and a.shape[-1] != n:
-            raise ValueError(f"joint arrays must have shape (..., {n}), got {a.shape}")
-        out.append(None if a is None else jnp.broadcast_to(a.astype(dtype), batch + (n,)))
-    return dtype, batch, out
+    batch = jnp.broadcast_shapes(*[a.shape[:-1] for a in arrays])
+    return dtype, batch, [jnp.broadcast_to(a.astype(dtype), batch + (n,)) for a in arrays]
 
 
-def _joint_transforms(chain, q, dtype):
-    """``[(R_i (..., 3, 3), p_i (..., 3))]``: the pose of ``F_i`` in ``F_{i-1}``."""
-    rot, trans = jnp.asarray(chain.rot, dtype), jnp.asarray(chain.trans, dtype)
+class _Consts:
+    """The chain's constants as nested Python floats (concrete chain) or traced arrays (chain as jit argument)."""
+
+    def __init__(self, chain, dtype):
+        traced = _is_traced(chain.rot, chain.trans, chain.mass, chain.com, chain.inertia, chain.gravity_vector)
+        cast = (lambda x: jnp.asarray(x, dtype)) if traced else _as_consts  # noqa: E731
+        self.rot, self.trans = cast(chain.rot), cast(chain.trans)
+        self.m, self.h, self.ib = (cast(x) for x in body_parameters(chain))
+        self.g = cast(chain.gravity_vector)
+        self.types = chain.joint_types
+
+
+def _joint_transforms(k: _Consts, q):
+    """``[(R_i rows, p_i)]``: the pose of ``F_i`` in ``F_{i-1}``."""
     out = []
-    for i, t in enumerate(chain.joint_types):
-        qi = q[..., i, None]
+    if any(t == "revolute" for t in k.types):
+        sq, cq = jnp.sin(q), jnp.cos(q)
+    for i, t in enumerate(k.types):
+        rk, tk = k.rot[i], k.trans[i]
         if t == "revolute":
-            c, s = jnp.cos(qi), jnp.sin(qi)
-            x, y, z = rot[i, :, 0], rot[i, :, 1], rot[i, :, 2]
-            r = jnp.stack([c * x + s * y, c * y - s * x, jnp.broadcast_to(z, (c * x).shape)], axis=-1)
-            p = jnp.broadcast_to(trans[i], r.shape[:-1])
+            c, s = cq[..., i], sq[..., i]
+            r = [[_add(_mul(c, rk[j][0]), _mul(s, rk[j][1])), _sub(_mul(c, rk[j][1]), _mul(s, rk[j][0])), rk[j][2]]
+                 for j in range(3)]
+            p = [tk[0], tk[1], tk[2]]
         else:
-            r = jnp.broadcast_to(rot[i], q.shape[:-1] + (3, 3))
-            p = trans[i] + qi * rot[i, :, 2]
+            qi = q[..., i]
+            r = [[rk[j][0], rk[j][1], rk[j][2]] for j in range(3)]
+            p = [_add(tk[j], _mul(qi, rk[j][2])) for j in range(3)]
         out.append((r, p))
     return out
 
 
-def _rnea(chain, xs, q, dq, ddq, g, dtype):
-    """Joint torques (..., n) of the Newton-Euler recursion; ``dq``/``ddq`` None mean zero, ``g`` None no gravity."""
-    m, h, ib = (jnp.asarray(x, dtype) for x in body_parameters(chain))
-    batch = q.shape[:-1]
-    zero = jnp.zeros(batch + (3,), dtype)
+def _rnea(k: _Consts, xs, dq, ddq, gravity: bool = True):
+    """Joint torques (list of n scalars) of the Newton-Euler recursion; ``dq``/``ddq`` None mean zero."""
+    zero = [0.0, 0.0, 0.0]
     w, wd = zero, zero
-    a = zero if g is None else jnp.broadcast_to(-jnp.asarray(g, dtype), batch + (3,))  # base "accelerates up"
-    forces = []
+    a = [_neg(k.g[j]) for j in range(3)] if gravity else zero  # the base "accelerates up" against gravity
     moving = dq is not None
-    for i, (t, (r, p)) in enumerate(zip(chain.joint_types, xs)):
+    forces = []
+    for i, (r, p) in enumerate(xs):
         if moving:
-            a = a + _cross(wd, p) + _cross(w, _cross(w, p))
+            a = _vadd(a, _vadd(_cross(wd, p), _cross(w, _cross(w, p))))
         elif ddq is not None:
-            a = a + _cross(wd, p)
-        a = _mtv(r, a)
-        w, wd = _mtv(r, w), _mtv(r, wd)
-        ez = jnp.zeros(batch + (3,), dtype).at[..., 2].set(1.0)
-        if t == "revolute":
+            a = _vadd(a, _cross(wd, p))
+        a, w, wd = _mtv(r, a), _mtv(r, w), _mtv(r, wd)
+        if k.types[i] == "revolute":
             if moving:
-                wd = wd + dq[..., i, None] * _cross_z(w)
-                w = w + dq[..., i, None] * ez
+                wd = _vadd(wd, _vscale(dq[..., i], _cross_z(w)))
+                w = [w[0], w[1], _add(w[2], dq[..., i])]
             if ddq is not None:
-                wd = wd + ddq[..., i, None] * ez
+                wd = [wd[0], wd[1], _add(wd[2], ddq[..., i])]
         else:
             if moving:
-                a = a + 2.0 * dq[..., i, None] * _cross_z(w)
+                a = _vadd(a, _vscale(_mul(2.0, dq[..., i]), _cross_z(w)))
             if ddq is not None:
-                a = a + ddq[..., i, None] * ez
-        f = m[i] * a + _cross(wd, h[i])
-        nn = _mv(ib[i], wd) + _cross(h[i], a)
+                a = [a[0], a[1], _add(a[2], ddq[..., i])]
+        m, h, ib = k.m[i], [k.h[i][j] for j in range(3)], [[k.ib[i][j][c] for c in range(3)] for j in range(3)]
+        f = _vadd(_vscale(m, a), _cross(wd, h))
+        nn = _vadd(_mv(ib, wd), _cross(h, a))
         if moving:
-            f = f + _cross(w, _cross(w, h[i]))
-            nn = nn + _cross(w, _mv(ib[i], w))
+            f = _vadd(f, _cross(w, _cross(w, h)))
+            nn = _vadd(nn, _cross(w, _mv(ib, w)))
         forces.append((f, nn))
     tau = [None] * len(xs)
     f_next = n_next = None
@@ -157,78 +167,92 @@ def _rnea(chain, xs, q, dq, ddq, g, dtype):
         if f_next is not None:
             r, p = xs[i + 1]
             fc = _mv(r, f_next)
-            f = f + fc
-            nn = nn + _mv(r, n_next) + _cross(p, fc)
-        tau[i] = nn[..., 2] if chain.joint_types[i] == "revolute" else f[..., 2]
+            f = _vadd(f, fc)
+            nn = _vadd(_vadd(nn, _mv(r, n_next)), _cross(p, fc))
+        tau[i] = nn[2] if k.types[i] == "revolute" else f[2]
         f_next, n_next = f, nn
-    return jnp.stack(tau, axis=-1) if tau else jnp.zeros(batch + (0,), dtype)
+    return tau
 
 
-def _crba(chain, xs, dtype, batch):
-    """Joint-space mass matrix (..., n, n) by composite rigid bodies (inertias summed tip to base)."""
-    n = chain.n_joints
-    m, h, ib = (jnp.asarray(x, dtype) for x in body_parameters(chain))
-    eye = jnp.eye(3, dtype=dtype)
+def _crba(k: _Consts, xs):
+    """Joint-space mass matrix (n x n nested scalars) by composite rigid bodies (inertias summed tip to base)."""
+    n = len(xs)
     comp = [None] * n
     for i in reversed(range(n)):
-        mi, hi, ii = m[i], jnp.broadcast_to(h[i], batch + (3,)), jnp.broadcast_to(ib[i], batch + (3, 3))
+        mi, hi = k.m[i], [k.h[i][j] for j in range(3)]
+        ii = [[k.ib[i][j][c] for c in range(3)] for j in range(3)]
         if i + 1 < n:
             mc, hc, ic = comp[i + 1]
             r, p = xs[i + 1]
-            u = _mv(r, hc)  # child's first moment about its origin, parent coordinates
-            rir = jnp.matmul(jnp.matmul(r, ic), jnp.swapaxes(r, -1, -2))
-            pp, pu = (p * p).sum(-1), (p * u).sum(-1)
-            outer = lambda a, b: a[..., :, None] * b[..., None, :]  # noqa: E731
-            ii = ii + rir + mc * (pp[..., None, None] * eye - outer(p, p)) \
-                - (outer(p, u) + outer(u, p) - 2.0 * pu[..., None, None] * eye)
-            hi = hi + u + mc * p
-            mi = mi + mc
+            u = _mv(r, hc)  # the child's first moment about its origin, in parent coordinates
+            ri = [[_dot(r[j], [ic[0][c], ic[1][c], ic[2][c]]) for c in range(3)] for j in range(3)]  # R Ic
+            pp, pu = _dot(p, p), _dot(p, u)
+            new = [[None] * 3 for _ in range(3)]
+            for j in range(3):
+                for c in range(j, 3):
+                    x = _add(ii[j][c], _dot(ri[j], r[c]))  # + (R Ic R^T)[j, c]
+                    x = _sub(x, _mul(mc, _mul(p[j], p[c])))
+                    x = _sub(x, _add(_mul(p[j], u[c]), _mul(u[j], p[c])))
+                    if j == c:
+                        x = _add(x, _add(_mul(mc, pp), _mul(2.0, pu)))
+                    new[j][c] = new[c][j] = x
+            ii = new
+            hi = _vadd(_vadd(hi, u), _vscale(mc, p))
+            mi = _add(mi, mc)
         comp[i] = (mi, hi, ii)
     ent = [[None] * n for _ in range(n)]
     for i in range(n):
         mi, hi, ii = comp[i]
-        if chain.joint_types[i] == "revolute":  # unit rotation about z: momentum (z x h, Ibar z)
-            f, nn = _z_cross(hi), ii[..., :, 2]
+        if k.types[i] == "revolute":  # unit rotation about z: momentum (z x h, Ibar z)
+            f, nn = _z_cross(hi), [ii[0][2], ii[1][2], ii[2][2]]
         else:  # unit translation along z: (m z, h x z)
-            f = jnp.zeros(batch + (3,), dtype).at[..., 2].set(mi)
-            nn = _cross_z(hi)
+            f, nn = [0.0, 0.0, mi], _cross_z(hi)
         for j in range(i, -1, -1):
             if j < i:
                 r, p = xs[j + 1]
                 f = _mv(r, f)
-                nn = _mv(r, nn) + _cross(p, f)
-            ent[j][i] = ent[i][j] = nn[..., 2] if chain.joint_types[j] == "revolute" else f[..., 2]
-    if not n:
-        return jnp.zeros(batch + (0, 0), dtype)
-    return jnp.stack([jnp.stack(row, axis=-1) for row in ent], axis=-2)
+                nn = _vadd(_mv(r, nn), _cross(p, f))
+            ent[j][i] = ent[i][j] = nn[2] if k.types[j] == "revolute" else f[2]
+    return ent
+
+
+def _stack(entries, batch, dtype, depth):
+    """Nested lists of scalars (floats or batch arrays) -> one array (batch + shape)."""
+    if depth == 0:
+        return jnp.full(batch, entries, dtype) if isinstance(entries, float) else \
+            jnp.broadcast_to(jnp.asarray(entries, dtype), batch)
+    if not entries:
+        return jnp.zeros(batch + (0,) * depth, dtype)
+    return jnp.stack([_stack(e, batch, dtype, depth - 1) for e in entries], axis=-1 if depth == 1 else -2)
+
+
+def _run(chain, arrays, fn):
+    dtype, batch, arrays = _prepare(chain, *arrays)
+    k = _Consts(chain, dtype)
+    return fn(k, _joint_transforms(k, arrays[0]), arrays, dtype, batch)
 
 
 def inverse_dynamics(chain, q, dq, ddq):
     """``tau = M(q) ddq + C(q, dq) dq + g(q)`` (..., n) [Nm or N] by RNEA."""
-    dtype, batch, (q, dq, ddq) = _prepare(chain, q, dq, ddq)
-    return _rnea(chain, _joint_transforms(chain, q, dtype), q, dq, ddq, chain.gravity_vector, dtype)
+    return _run(chain, (q, dq, ddq), lambda k, xs, a, dt, b: _stack(_rnea(k, xs, a[1], a[2]), b, dt, 1))
 
 
 def bias(chain, q, dq):
     """Gravity + Coriolis/centrifugal torques ``C(q, dq) dq + g(q)`` (..., n) [Nm or N] (MuJoCo's ``qfrc_bias``)."""
-    dtype, batch, (q, dq) = _prepare(chain, q, dq)
-    return _rnea(chain, _joint_transforms(chain, q, dtype), q, dq, None, chain.gravity_vector, dtype)
+    return _run(chain, (q, dq), lambda k, xs, a, dt, b: _stack(_rnea(k, xs, a[1], None), b, dt, 1))
 
 
 def gravity(chain, q):
     """Gravity torques ``g(q)`` (..., n) [Nm or N]: the torque that holds the chain still at ``q``."""
-    dtype, batch, (q,) = _prepare(chain, q)
-    return _rnea(chain, _joint_transforms(chain, q, dtype), q, None, None, chain.gravity_vector, dtype)
+    return _run(chain, (q,), lambda k, xs, a, dt, b: _stack(_rnea(k, xs, None, None), b, dt, 1))
 
 
 def mass_matrix(chain, q):
     """Joint-space inertia ``M(q)`` (..., n, n), symmetric positive definite when every joint moves mass."""
-    dtype, batch, (q,) = _prepare(chain, q)
-    return _crba(chain, _joint_transforms(chain, q, dtype), dtype, batch)
+    return _run(chain, (q,), lambda k, xs, a, dt, b: _stack(_crba(k, xs), b, dt, 2))
 
 
 def mass_matrix_and_bias(chain, q, dq):
     """``(M(q), bias(q, dq))`` sharing the joint transforms (the measurement's dynamics in one pass)."""
-    dtype, batch, (q, dq) = _prepare(chain, q, dq)
-    xs = _joint_transforms(chain, q, dtype)
-    return _crba(chain, xs, dtype, batch), _rnea(chain, xs, q, dq, None, chain.gravity_vector, dtype)
+    return _run(chain, (q, dq), lambda k, xs, a, dt, b: (_stack(_crba(k, xs), b, dt, 2),
+                                                         _stack(_rnea(k, xs, a[1], None), b, dt, 1)))
