@@ -246,17 +246,14 @@ def test_contact_force_readout_matches_constraint_forces():
     against the constraint rows (efc_force: sum of the pyramid edges / the elliptic normal row) and the
     joint-space force balance of the flange wrench (J^+T of J_c^T f)."""
     import mujoco
-    import importlib
-    R = importlib.import_module("impedax.sim.rollout")
     for cone in (mujoco.mjtCone.mjCONE_PYRAMIDAL, mujoco.mjtCone.mjCONE_ELLIPTIC):
         env = Env(wiping_robot(), task=Wipe())
         env.model.opt.cone = cone
         state = env.reset(KEY, 1)
-        batch = R._CBatch(env, 1, state.model)
-        ctl = R._c_control_fn(env, impedance_policy)
         g = Gains.wiping()
         for _ in range(1800):
-            state, out = R._c_step(env, batch, state, lambda c, mm, s, t, k, f: ctl(c, mm, s, t, g, k, f))
+            state, out = env.step(state, g)
+        batch = env.engine.batch(1, state.model)  # the MjData the last step left
         m, d = env.model, batch.datas[0]
         assert d.ncon == 1
         c = d.contact[0]

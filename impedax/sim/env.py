@@ -1,10 +1,11 @@
 """A batched closed-loop environment: an embedded (or user) robot, the impedax controller, a task.
 
-Two physics backends behind one API:
+The physics runs on one backend object chosen at construction (:mod:`impedax.sim.backend`):
 
-- ``"mjx"``: MuJoCo MJX (``impl="jax"``), everything in one jitted, vmapped ``lax.scan``; differentiable.
-- ``"mujoco"``: MuJoCo's C engine on the CPU, one ``MjData`` per env, the same jitted controller and policy
-  called once per control step for the whole batch (``mj_step1`` -> measure -> control -> ``mj_step2``).
+- ``"mjx"``: MuJoCo MJX (:mod:`impedax.sim.mjx_backend`), pure JAX; :meth:`Env.step` can be jitted,
+  vmapped, differentiated and scanned.
+- ``"mujoco"``: MuJoCo's C engine on the CPU (:mod:`impedax.sim.c_backend`), one ``MjData`` per env, the
+  jitted measurement, policy and controller called once per control step for the whole batch.
 
 Per control period (both backends): position/velocity stages of the physics, the arms' measurements, the
 policy's command, ``impedax.step`` (with gravity + Coriolis compensation added after the rate limiter,
@@ -17,6 +18,7 @@ single arm): e.g. ``SimState.controller.stiffness`` is (B, A, 6).
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import functools
 from typing import Any, Callable, Optional
@@ -28,86 +30,17 @@ import numpy as np
 
 import impedax as ix
 from impedax import orientation as ori
-from impedax._struct import pytree_dataclass
 from impedax.measure import measure_mujoco
+from impedax.sim import backend as _backend
+from impedax.sim.backend import flange_xfrc as _flange_xfrc
 from impedax.sim.policies import Gains, Observation, impedance_policy
-from impedax.sim.tasks import HomePose, Hold, JointTrajectory, Task, Wipe
+from impedax.sim.state import ModelParams, PhysicsState, Randomization, SimState
+from impedax.sim.tasks import HomePose, Hold, JointTrajectory, Task
 
 Array = Any
 Policy = Callable[[Observation, Any, Any], ix.Command]
 
-
-@dataclasses.dataclass(frozen=True)
-class Randomization:
-    """Per-env randomization drawn at :meth:`Env.reset` (uniform ranges; defaults: none).
-
-    Attributes:
-      payload_mass: (lo, hi) point mass at each arm's flange [kg].
-      joint_damping_scale: (lo, hi) factor on every joint's viscous damping.
-      friction_scale: (lo, hi) factor on every joint's friction loss.
-      q_noise: initial joint offset from home, uniform in +-q_noise [rad].
-    """
-
-    payload_mass: tuple = (0.0, 0.0)
-    joint_damping_scale: tuple = (1.0, 1.0)
-    friction_scale: tuple = (1.0, 1.0)
-    q_noise: float = 0.0
-
-    @classmethod
-    def robust(cls) -> "Randomization":
-        """The randomization used for tuning: payloads up to 1.5 kg, +-30 % damping/friction, 0.1 rad."""
-        return cls(payload_mass=(0.0, 1.5), joint_damping_scale=(0.7, 1.3), friction_scale=(0.7, 1.3), q_noise=0.1)
-
-
-@pytree_dataclass
-class ModelParams:
-    """The per-env model fields that randomization changes (B leading)."""
-
-    body_mass: Array
-    body_ipos: Array
-    body_inertia: Array
-    dof_damping: Array
-    dof_frictionloss: Array
-
-
-@pytree_dataclass
-class PhysicsState:
-    """MuJoCo C backend state as arrays (B leading): enough to resume ``MjData`` exactly."""
-
-    qpos: Array
-    qvel: Array
-    act: Array
-    qacc_warmstart: Array
-    time: Array
-
-
-@pytree_dataclass
-class SimState:
-    """Everything a rollout carries (B leading).
-
-    Attributes:
-      physics: ``mjx.Data`` (backend "mjx") or :class:`PhysicsState` (backend "mujoco").
-      controller: :class:`impedax.ControllerState` (B, A, ...).
-      task: the task's state pytree.
-      model: :class:`ModelParams` of each env.
-      time: (B,) control time [s].
-      contact_force: (B, A) normal contact force on each arm at the last step [N].
-      key: (B, 2) PRNG keys for stochastic policies.
-    """
-
-    physics: Any
-    controller: ix.ControllerState
-    task: Any
-    model: ModelParams
-    time: Array
-    contact_force: Array
-    key: Array
-
-
-def _quat_np(rot):
-    q = np.zeros(4)
-    mujoco.mju_mat2Quat(q, np.asarray(rot, float).ravel())
-    return q
+__all__ = ["Env", "Randomization", "ModelParams", "PhysicsState", "SimState"]
 
 
 class Env:
@@ -115,25 +48,34 @@ class Env:
 
     Args:
       robot: an :class:`impedax.robots.Robot` (``impedax.robots.load("panda")``).
-      controller: a :class:`ControllerConfig` or ``None`` (the reference defaults). ``n_joints`` must match;
+      controller: a :class:`ControllerConfig` or ``None`` (:meth:`default_config`). ``n_joints`` must match;
         ``compensate_bias`` is set from ``gravity_compensation`` and ``torque_limit`` defaults to the
         arm's torque limits.
       task: a :class:`~impedax.sim.tasks.Task` (default :class:`Hold`).
       backend: "mujoco" (C engine, CPU), "mjx", or "auto" (MJX where a GPU is present, else the C engine).
       physics_substeps: physics steps per control period; default ``round(1 / (f * timestep))``.
       gravity_compensation: add gravity + Coriolis torques (``qfrc_bias``), as the arms' firmware does.
-      contacts: keep collisions; default: only for tasks that need them (:class:`Wipe`).
+      contacts: keep collisions; default: the task's ``contacts`` (True for :class:`Wipe`).
       randomization: :class:`Randomization` applied at :meth:`reset`.
       solver_iterations, ls_iterations: constraint solver iterations; default 4 / 8 on MJX (small keeps it
         fast and reverse-mode friendly), the model's own (100 / 50, early exit at tolerance) on the C engine,
         where 4 iterations leave contact forces unconverged (a few % off in the wiping task).
       impl: MJX implementation (``"jax"`` is needed for gradients).
+      home: the arms' start pose (:class:`HomePose`, root frames); default: the robot's home keyframe.
+        The task is bound (:meth:`Task.bind`) against the keyframe's pose in either case.
+
+    Attributes:
+      backend: the backend's name ("mjx" or "mujoco"); engine: the backend object
+        (:class:`impedax.sim.backend.Backend`); model: the simulated ``MjModel``; config: the controller's
+        :class:`ControllerConfig`; task: the bound task; home: the arms' :class:`HomePose` (replaceable:
+        :meth:`reset` starts from it); control_dt: control period [s].
     """
 
     def __init__(self, robot, controller: Optional[ix.ControllerConfig] = None, task: Task = None,
                  backend: str = "mujoco", physics_substeps: Optional[int] = None, gravity_compensation: bool = True,
                  contacts: Optional[bool] = None, randomization: Randomization = Randomization(),
-                 solver_iterations: Optional[int] = None, ls_iterations: Optional[int] = None, impl: str = "jax"):
+                 solver_iterations: Optional[int] = None, ls_iterations: Optional[int] = None, impl: str = "jax",
+                 home: Optional[HomePose] = None):
         task = Hold() if task is None else task
         if backend == "auto":
             backend = "mjx" if any(d.platform == "gpu" for d in jax.devices()) else "mujoco"
@@ -143,9 +85,6 @@ class Env:
         n = arms[0].n_joints
         if any(a.n_joints != n for a in arms):
             raise ValueError("all arms of a model must have the same number of joints")
-        # simulation default: fast filters (time constant ~0.15 s instead of the reference's ~10 s) and the
-        # exact nullspace projector (the reference's damped one leaks nullspace torque into the task: a
-        # steady-state error of ~1 cm at 10 Nm/rad nullspace stiffness, see the README)
         cfg = controller or self.default_config(n)
         if cfg.n_joints != n:
             raise ValueError(f"ControllerConfig.n_joints={cfg.n_joints} but the robot has {n} joints")
@@ -155,9 +94,8 @@ class Env:
         self.robot, self.arms, self.backend, self.impl = robot, arms, backend, impl
         self.randomization = randomization
 
-        m = _copy_model(robot.model)
-        if contacts is None:
-            contacts = isinstance(task, Wipe)
+        m = copy.deepcopy(robot.model)
+        contacts = bool(task.contacts if contacts is None else contacts)
         if not contacts:
             m.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_CONTACT)
         if backend == "mjx":  # fixed, small iteration counts: fast and reverse-mode friendly
@@ -174,33 +112,37 @@ class Env:
         if abs(sub * m.opt.timestep - self.control_dt) > 1e-9:
             raise ValueError(f"control period {self.control_dt} s is not a multiple of the timestep {m.opt.timestep} s")
         self.physics_substeps = sub
-        self.contacts = bool(contacts)
-
-        # static indices
+        self.contacts = contacts
         self.n_arms, self.n_joints = len(arms), n
-        self._qadr = np.stack([a.qpos_adr for a in arms])
-        self._dadr = np.stack([a.dof_adr for a in arms])
-        self._act = np.stack([a.actuator_ids for a in arms])
-        if np.any(self._act < 0):
-            raise ValueError("every controlled joint needs a motor actuator")
-        self._flange_body = np.array([m.site_bodyid[a.site_id] for a in arms])
+        self.layout = _backend.Layout.of(m, arms, sub, self.control_dt, contacts)
+        self.engine = _backend.make(backend, self.layout, impl=impl)
         self._tau_max = np.stack([a.tau_max for a in arms])
-        self.table_geoms = np.array([i for i in range(m.ngeom)
-                                     if (mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, i) or "").startswith("table")],
-                                    dtype=int)
+        self.table_geoms = self.layout.table_geoms
         self.home = self._home_pose()
-        self.task = self._bind_task(task)
-        self._mjx = None
-        self._jit_cache = {}
+        self.task = task.bind(self)
+        if home is not None:
+            self.home = home
+        self._cache = {}
+
+    # deprecated spellings of the layout's indices (kept for scripts that used them)
+    _qadr = property(lambda self: self.layout.qpos_adr)
+    _dadr = property(lambda self: self.layout.dof_adr)
+    _act = property(lambda self: self.layout.actuators)
+    _flange_body = property(lambda self: self.layout.flange_bodies)
 
     @property
     def model_randomized(self) -> bool:
         """Whether :attr:`randomization` draws per-env model fields (payload, joint damping/friction).
 
-        When it does not, MJX steps use the static model (about twice the physics throughput)."""
-        r = self.randomization
-        return (r.payload_mass[1] > 0 or tuple(r.joint_damping_scale) != (1.0, 1.0)
-                or tuple(r.friction_scale) != (1.0, 1.0))
+        The backends decide from each state's ``model.randomized`` (set by :meth:`reset`)."""
+        return self.randomization.draws_model
+
+    @property
+    def mjx_model(self):
+        """The ``mjx.Model`` of an MJX env."""
+        if self.backend != "mjx":
+            raise AttributeError("mjx_model: this env runs on MuJoCo's C engine")
+        return self.engine.mjx_model
 
     @staticmethod
     def default_config(n_joints: int, **overrides) -> ix.ControllerConfig:
@@ -215,70 +157,40 @@ class Env:
 
     # ------------------------------------------------------------------------------------------ set-up
 
+    def measure_at(self, qpos: np.ndarray, qvel: Optional[np.ndarray] = None) -> list:
+        """Per arm :func:`impedax.measure.measure_mujoco` (numpy) of the env's model at ``qpos`` (nq,)
+        after ``mj_forward``: host-side set-up (home pose, reset, task references), not the loop's path."""
+        d = mujoco.MjData(self.model)
+        d.qpos[:] = qpos
+        if qvel is not None:
+            d.qvel[:] = qvel
+        mujoco.mj_forward(self.model, d)
+        return [measure_mujoco(self.model, d, a) for a in self.arms]
+
     def _home_pose(self) -> HomePose:
-        d = self.robot.make_data()
-        ms = [measure_mujoco(self.model, d, a) for a in self.arms]
-        q = np.stack([np.asarray(mm.q) for mm in ms])
-        return HomePose(q=q, position=np.stack([np.asarray(mm.position) for mm in ms]),
+        ms = self.measure_at(self.robot.make_data().qpos)
+        return HomePose(q=np.stack([np.asarray(mm.q) for mm in ms]),
+                        position=np.stack([np.asarray(mm.position) for mm in ms]),
                         orientation=np.stack([np.asarray(mm.orientation) for mm in ms]))
 
-    def _bind_task(self, task):
-        if isinstance(task, JointTrajectory):
-            if task.q.shape[1] != self.n_joints:
-                raise ValueError(f"JointTrajectory waypoints have {task.q.shape[1]} joints, the arm {self.n_joints}")
-            m, d = self.model, mujoco.MjData(self.model)
-            steps = int(np.ceil(task.times[-1] / self.control_dt)) + 1
-            ts = jnp.arange(steps) * self.control_dt
-            qs, dqs = jax.vmap(lambda t: jax.jvp(task.joint_target, (t,), (jnp.ones_like(t),)))(ts)
-            qs, dqs = np.asarray(qs, float), np.asarray(dqs, float)
-            poses = np.zeros((steps, self.n_arms, 19))
-            jacp, jacr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
-            for k in range(steps):
-                for i, arm in enumerate(self.arms):
-                    d.qpos[arm.qpos_adr] = qs[k]
-                mujoco.mj_kinematics(m, d)
-                mujoco.mj_comPos(m, d)
-                for i, arm in enumerate(self.arms):
-                    rb = d.xmat[arm.base_body_id].reshape(3, 3)
-                    poses[k, i, :3] = rb.T @ (d.site_xpos[arm.site_id] - d.xpos[arm.base_body_id])
-                    poses[k, i, 3:7] = _quat_np(rb.T @ d.site_xmat[arm.site_id].reshape(3, 3))
-                    mujoco.mj_jacSite(m, d, jacp, jacr, arm.site_id)
-                    poses[k, i, 7:10] = rb.T @ (jacp[:, arm.dof_adr] @ dqs[k])
-                    poses[k, i, 10:13] = rb.T @ (jacr[:, arm.dof_adr] @ dqs[k])
-            if steps > 1:
-                poses[:, :, 13:19] = np.gradient(poses[:, :, 7:13], self.control_dt, axis=0)
-            return task.with_poses(poses, self.control_dt)
-        if isinstance(task, Wipe) and (task.surface_z is None or task.start_xy is None):
-            info = getattr(self.robot, "scene_info", {}) or {}
-            if "table_top_z" not in info:
-                raise ValueError("Wipe needs a scene with a table: impedax.robots.load(name, scene='table')")
-            if "tool_length" not in info:
-                import warnings
-                warnings.warn("Wipe on a robot without a tool: the wrist touches the table off-axis and the contact "
-                              "chatters while sliding; use impedax.sim.wiping_robot()", stacklevel=3)
-            # the tool tip (tool_length below the flange) touches the surface
-            out = Wipe(task.normal_force, task.length, task.speed, task.direction[:2], task.move_start,
-                       task.score_start,
-                       surface_z=float(info["table_top_z"]) + float(info.get("tool_length", 0.0)),
-                       start_xy=tuple(self.home.position[0, :2]))
-            return out
-        return task
-
     def nominal_model_params(self, batch: int) -> ModelParams:
+        """The env's own model fields tiled over ``batch`` envs (numpy; ``randomized=False``)."""
         m = self.model
         tile = lambda x: np.broadcast_to(np.asarray(x, float), (batch,) + np.shape(x)).copy()  # noqa: E731
         return ModelParams(tile(m.body_mass), tile(m.body_ipos), tile(m.body_inertia), tile(m.dof_damping),
                            tile(m.dof_frictionloss))
 
-    def _randomize_model(self, key, batch) -> ModelParams:
-        r, m = self.randomization, self.model
+    def _randomize_model(self, key, batch, randomization: Optional[Randomization] = None) -> ModelParams:
+        r, m = randomization or self.randomization, self.model
         mp = self.nominal_model_params(batch)
+        if not r.draws_model:
+            return mp
         k1, k2, k3 = jax.random.split(key, 3)
         u = lambda k, shape, lo_hi: np.asarray(jax.random.uniform(k, shape, minval=lo_hi[0], maxval=lo_hi[1]))  # noqa
         if r.payload_mass[1] > 0:
             pm = u(k1, (batch, self.n_arms), r.payload_mass)
             for i, arm in enumerate(self.arms):
-                b = int(self._flange_body[i])
+                b = int(self.layout.flange_bodies[i])
                 r_site = np.asarray(m.site_pos[arm.site_id])  # payload at the site, body frame
                 m0, c0 = mp.body_mass[:, b].copy(), mp.body_ipos[:, b].copy()
                 mt = m0 + pm[:, i]
@@ -290,18 +202,18 @@ class Env:
                 mp.body_mass[:, b], mp.body_ipos[:, b] = mt, c
         mp.dof_damping[:] *= u(k2, (batch, 1), r.joint_damping_scale)
         mp.dof_frictionloss[:] *= u(k3, (batch, 1), r.friction_scale)
-        return mp
+        return mp.replace(randomized=True)
 
     # ------------------------------------------------------------------------------------------ reset
 
     def reset(self, key, batch_size=1, randomization: Optional[Randomization] = None) -> SimState:
-        """Initial states of ``batch_size`` envs drawn from ``key``.
+        """Initial states of ``batch_size`` envs drawn from ``key`` (pure: the env is not changed).
 
         Args:
           key: a PRNG key; the same key gives the same draws, different keys different ones.
           batch_size: number of envs B (an int or a 1-tuple ``(B,)``).
-          randomization: overrides the env's :class:`Randomization` for this reset (and for the C
-            backend's per-env models built from the returned ``state.model``).
+          randomization: replaces the env's :class:`Randomization` for this reset only (the drawn model
+            fields travel in ``state.model``, which the backends use).
 
         Draws: initial joint offsets (``q_noise``), payload mass at each flange, joint damping and
         friction scales, and the task's own state (e.g. :class:`Reach` targets). The controller starts
@@ -313,69 +225,93 @@ class Env:
             batch_size = batch_size[0]
         if int(batch_size) < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
-        if randomization is not None:
-            self.randomization = randomization
+        rnd = self.randomization if randomization is None else randomization
         B, A, n = int(batch_size), self.n_arms, self.n_joints
         kq, km, kt, kp = jax.random.split(key, 4)
         q0 = np.broadcast_to(self.home.q, (B, A, n)).copy()
-        if self.randomization.q_noise > 0:
-            q0 += np.asarray(jax.random.uniform(kq, (B, A, n), minval=-1.0, maxval=1.0)) * self.randomization.q_noise
+        if rnd.q_noise > 0:
+            q0 += np.asarray(jax.random.uniform(kq, (B, A, n), minval=-1.0, maxval=1.0)) * rnd.q_noise
             q0 = np.clip(q0, np.stack([a.q_min for a in self.arms]), np.stack([a.q_max for a in self.arms]))
-        mp = self._randomize_model(km, B)
+        mp = self._randomize_model(km, B, rnd)
         task_state = jax.vmap(lambda k: self.task.init(k, self.home))(jax.random.split(kt, B))
         qpos = np.broadcast_to(self.model.qpos0, (B, self.model.nq)).copy()
         key_id = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_KEY, "home")
         if key_id >= 0:
             qpos[:] = self.model.key_qpos[key_id]
         for i in range(A):
-            qpos[:, self._qadr[i]] = q0[:, i]
+            qpos[:, self.layout.qpos_adr[i]] = q0[:, i]
         # the controller starts holding the initial pose, then filters towards the task reference
-        meas0 = self._measure_batch_c(qpos, mp)
+        dtype = jnp.result_type(float)
+        ms = [self.measure_at(qpos[b]) for b in range(B)]
+        meas0 = ix.Measurement(*(jnp.asarray(np.stack([[getattr(mm, f) for mm in row] for row in ms]), dtype)
+                                 for f in ("q", "dq", "position", "orientation", "jacobian", "mass_matrix", "bias")))
         ref = jax.vmap(lambda ts: self.task.reference(ts, 0.0))(task_state)
         obs = Observation(meas0, ref, jnp.zeros(B), jnp.zeros((B, A)))
-        dummy_gains = Gains.default()
-        cmd = jax.vmap(lambda o: impedance_policy(o, dummy_gains))(obs)
+        cmd = jax.vmap(lambda o: impedance_policy(o, Gains.default()))(obs)
         current = cmd.replace(position=meas0.position, orientation=meas0.orientation, nullspace_q=meas0.q,
                               wrench=jnp.zeros_like(cmd.wrench))
-        cstate = ix.init(self.config, cmd, current=current)
-        physics = self._init_physics(qpos, mp)
-        dtype = jnp.result_type(float)
-        cstate = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), cstate)
-        state = SimState(physics=physics, controller=cstate, task=task_state,
-                         model=jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), mp) if self.backend == "mjx" else mp,
-                         time=jnp.zeros(B, dtype), contact_force=jnp.zeros((B, A), dtype),
-                         key=jax.random.split(kp, B))
-        if self.backend == "mjx":
-            # committed to the device like a rollout's outputs: feeding a returned state back into
-            # ``rollout`` then hits the same compiled program (uncommitted inputs compiled a second one)
-            state = jax.device_put(state, jax.local_devices()[0])
-        return state
+        cstate = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), ix.init(self.config, cmd, current=current))
+        state = SimState(physics=self.engine.init(qpos, mp), controller=cstate, task=task_state,
+                         model=self.engine.model_params(mp), time=jnp.zeros(B, dtype),
+                         contact_force=jnp.zeros((B, A), dtype), key=jax.random.split(kp, B))
+        return self.engine.place(state)
 
-    def _measure_batch_c(self, qpos, mp: ModelParams, qvel=None) -> ix.Measurement:
-        m, d = self.model, mujoco.MjData(self.model)
-        out = []
-        for b in range(qpos.shape[0]):
-            d.qpos[:] = qpos[b]
-            d.qvel[:] = 0.0 if qvel is None else qvel[b]
-            mujoco.mj_forward(m, d)
-            out.append([measure_mujoco(m, d, a) for a in self.arms])
-        stack = lambda f: np.stack([[getattr(mm, f) for mm in row] for row in out])  # noqa: E731
-        dtype = jnp.result_type(float)
-        return ix.Measurement(*(jnp.asarray(stack(f), dtype) for f in
-                                ("q", "dq", "position", "orientation", "jacobian", "mass_matrix", "bias")))
+    # ------------------------------------------------------------------------------------------ step
 
-    def _init_physics(self, qpos, mp):
-        B = qpos.shape[0]
-        if self.backend == "mujoco":
-            return PhysicsState(qpos=qpos, qvel=np.zeros((B, self.model.nv)), act=np.zeros((B, self.model.na)),
-                                qacc_warmstart=np.zeros((B, self.model.nv)), time=np.zeros(B))
-        mjx = self._mjx_module()
-        mx = self.mjx_model
-        dx0 = mjx.make_data(mx)
-        dtype = jnp.result_type(float)
-        return jax.vmap(lambda q: dx0.replace(qpos=jnp.asarray(q, dtype)))(jnp.asarray(qpos, dtype))
+    def step(self, state: SimState, params=None, policy: Policy = impedance_policy, jit: bool = True):
+        """One control period of every env: ``(state, outputs)`` (pure: neither ``self`` nor ``state`` change).
 
-    # ------------------------------------------------------------------------------------------ control
+        Args:
+          state: from :meth:`reset` or a previous step.
+          params: the policy's parameters (default ``Gains.default()``), shared by all envs; a policy
+            with the attribute ``batched_params = True`` gets one per env (B leading, e.g. a Command).
+          policy: ``(observation, params, key) -> Command`` for one env's arms.
+          jit: MJX: jit the step (False inside your own ``jit``/``grad``/``scan``); the C engine runs host
+            code with one jitted call in any case.
+
+        Returns:
+          the next state, and a dict of (B, A, ...) outputs: every name of :data:`impedax.sim.RECORDABLE`
+          plus ``jacobian`` (the measured (B, A, 6, n) Jacobian).
+        """
+        params = Gains.default() if params is None else params
+        if not jit:
+            return self._step(state, params, policy)
+        key = ("step", policy)
+        if key not in self._cache:
+            self._cache[key] = self.engine.jit(functools.partial(self._step, policy=policy))
+        return self._cache[key](state, params)
+
+    def _step(self, state, params, policy):
+        control = self.control_fn(policy)
+        inputs = (state.controller, state.task, state.time, params, state.key, state.contact_force)
+        physics, cf, (cstate, t, keys), out = self.engine.step(state.physics, state.model, control, inputs)
+        out = dict(out)
+        out["contact_force"] = cf
+        return state.replace(physics=physics, controller=cstate, time=t, contact_force=cf, key=keys), out
+
+    def control_fn(self, policy: Policy):
+        """The batched measurement-to-torque function of ``policy`` that the backends call (see
+        :mod:`impedax.sim.backend`): ``(meas (B, A, ...), inputs) -> (tau, disturbance, (controller, time,
+        keys), outputs)`` with ``inputs = (controller, task, time, params, keys, contact_force)``. Cached per
+        policy (the C backend jits it once)."""
+        key = ("control", policy)
+        if key not in self._cache:
+            batched = bool(getattr(policy, "batched_params", False))
+
+            def one(c, m, s, t, p, k, f):
+                k, sub = jax.random.split(k)
+                tau, c, out = self.control(c, m, s, t, p, sub, f, policy)
+                return tau, c, out, k, self.task.disturbance(s, t)
+
+            def control(meas, inputs):
+                cstate, ts, t, params, keys, cf = inputs
+                tau, c, out, k, dist = jax.vmap(one, in_axes=(0, 0, 0, 0, 0 if batched else None, 0, 0))(
+                    cstate, meas, ts, t, params, keys, cf)
+                out["jacobian"] = meas.jacobian
+                return tau, dist, (c, t + self.control_dt, k), out
+
+            self._cache[key] = control
+        return self._cache[key]
 
     def control(self, cstate, meas, task_state, t, params, key, contact_force, policy: Policy, filters=None):
         """One env's policy + controller (pure JAX, arm axis leading): ``(tau (A, n), cstate, outputs)``.
@@ -420,31 +356,11 @@ class Env:
 
     def flange_xfrc(self, wrench, site_pos, com_pos, base_rot):
         """MuJoCo ``xfrc_applied`` rows (A, 6) of the flange bodies for a wrench (A, 6) acting at the
-        flange sites in the arms' root frames: world force ``R_b f`` and moment ``R_b m + (p_site - p_com) x
-        R_b f`` (``xfrc_applied`` acts at the body's centre of mass). Works on numpy and jax arrays."""
-        xp = jnp if isinstance(wrench, jax.Array) else np
-        f = xp.einsum("aij,aj->ai", base_rot, wrench[:, :3])
-        m = xp.einsum("aij,aj->ai", base_rot, wrench[:, 3:]) + xp.cross(site_pos - com_pos, f)
-        return xp.concatenate([f, m], -1)
-
-    @property
-    def mjx_model(self):
-        if self._mjx is None:
-            mjx = self._mjx_module()
-            self._mjx = mjx.put_model(self.model, impl=self.impl)
-        return self._mjx
+        flange sites in the arms' root frames (see :func:`impedax.sim.backend.flange_xfrc`); numpy or jax."""
+        return _flange_xfrc(jnp if isinstance(wrench, jax.Array) else np, wrench, site_pos, com_pos, base_rot)
 
     @staticmethod
     def _mjx_module():
-        import contextlib
-        import io
+        from impedax.sim.mjx_backend import mjx_module
 
-        with contextlib.redirect_stdout(io.StringIO()):  # mujoco.mjx prints a note about the optional warp
-            from mujoco import mjx
-        return mjx
-
-
-def _copy_model(m: mujoco.MjModel) -> mujoco.MjModel:
-    import copy
-
-    return copy.deepcopy(m)
+        return mjx_module()

@@ -101,6 +101,48 @@ def gain_schedule_policy(obs: Observation, params, key=None) -> Command:
     return impedance_policy(obs, jax.tree_util.tree_map(interp, gains), key)
 
 
+@pytree_dataclass
+class GainSchedule:
+    """Time-varying impedance gains on K knots spread uniformly over ``[0, duration]`` (seconds of task
+    time), blended by a uniform cubic B-spline (C2-smooth in time; every blended gain is a convex combination
+    of four neighbouring knots, so it stays inside the knots' bounds: positive stiffness stays positive).
+
+    Attributes:
+      knots: a :class:`Gains` whose leaves have a leading knot axis K (stiffness (K, 6), damping_factors
+        (K, 6), nullspace_stiffness (K,), nullspace_damping_factor (K,), damping None or (K, 6)).
+      duration: () [s]; after it the last knots hold.
+    """
+
+    knots: Gains
+    duration: Array
+
+    @classmethod
+    def constant(cls, gains: Gains, n_knots: int, duration: float) -> "GainSchedule":
+        """A schedule that holds ``gains`` at every one of ``n_knots`` knots over ``duration`` [s]."""
+        if int(n_knots) < 2:
+            raise ValueError("a schedule needs >= 2 knots")
+        tile = lambda x: None if x is None else jnp.stack([jnp.asarray(x)] * int(n_knots))  # noqa: E731
+        k = Gains(tile(gains.stiffness), tile(gains.damping_factors), tile(gains.nullspace_stiffness),
+                  tile(gains.nullspace_damping_factor), tile(gains.damping))
+        return cls(k, jnp.asarray(float(duration)))
+
+    def at(self, t) -> Gains:
+        """The blended :class:`Gains` at time ``t`` [s] (traceable, differentiable in the knots and in t)."""
+        leaves = jax.tree_util.tree_leaves(self.knots)
+        n = leaves[0].shape[0]
+        u = jnp.clip(jnp.asarray(t) / self.duration, 0.0, 1.0) * (n - 1)
+        i = jnp.clip(jnp.floor(u), 0, n - 2)
+        f = u - i
+        w = jnp.stack([(1 - f) ** 3, 3 * f ** 3 - 6 * f ** 2 + 4, -3 * f ** 3 + 3 * f ** 2 + 3 * f + 1, f ** 3]) / 6.0
+        idx = jnp.clip(i.astype(jnp.int32) + jnp.arange(-1, 3), 0, n - 1)  # clamped ends: repeated end knots
+        return jax.tree_util.tree_map(lambda v: jnp.tensordot(w.astype(v.dtype), v[idx], axes=1), self.knots)
+
+
+def schedule_policy(obs: Observation, params: GainSchedule, key=None) -> Command:
+    """:func:`impedance_policy` with the gains of a :class:`GainSchedule` at the observation's time."""
+    return impedance_policy(obs, params.at(obs.time), key)
+
+
 def init_mlp(key, sizes=(13, 32, 32, 7)):
     """Weights of a small MLP for :func:`mlp_variable_impedance` (input 13, output 7 by default)."""
     params = []

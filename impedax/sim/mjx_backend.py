@@ -1,0 +1,163 @@
+"""The MuJoCo MJX backend: batched, pure JAX (jit, vmap, grad through ``lax.scan``).
+
+``SimState.physics`` is a batched ``mujoco.mjx.Data`` (B leading). One control period: ``mjx.fwd_position``
+and ``mjx.fwd_velocity`` (vmapped over envs), :func:`impedax.measure.measure_mjx` of every arm, the
+caller's control function, then ``mjx.fwd_actuation``, ``mjx.fwd_acceleration``, ``mjx.solve`` (skipped
+without constraints) and the model's integrator (``mjx.euler``/``implicit``/``rungekutta4``): the
+ctrl-dependent rest of ``mjx.step``; then ``substeps - 1`` plain ``mjx.step`` s with the torque held.
+
+Public MJX names only, except the contact force readout: MJX has no public per-contact force, so
+:meth:`MJXBackend.contact_force` reads ``Data._impl.contact`` and ``mjx._src.support.contact_force_dim``
+(present in mujoco-mjx 3.x and 4.x).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import time
+from typing import Optional
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+
+from impedax.measure import measure_mjx
+from impedax.sim.backend import Layout, flange_xfrc
+
+
+def mjx_module():
+    """``mujoco.mjx`` (imported quietly: it prints a note about the optional warp backend)."""
+    with contextlib.redirect_stdout(io.StringIO()):
+        from mujoco import mjx
+    return mjx
+
+
+class MJXBackend:
+    """MuJoCo MJX (``impl="jax"`` needed for gradients); see the module docstring."""
+
+    name = "mjx"
+    traceable = True
+
+    def __init__(self, layout: Layout, impl: str = "jax"):
+        self.layout, self.impl = layout, impl
+        self._mx = None
+
+    @property
+    def mjx_model(self):
+        """The ``mjx.Model`` of ``layout.model`` (put on first use, so option changes made after building the
+        env are seen)."""
+        if self._mx is None:
+            self._mx = mjx_module().put_model(self.layout.model, impl=self.impl)
+        return self._mx
+
+    # ------------------------------------------------------------------------------------ state
+
+    def init(self, qpos, model):
+        mjx = mjx_module()
+        dtype = jnp.result_type(float)
+        dx0 = mjx.make_data(self.mjx_model)
+        return jax.vmap(lambda q: dx0.replace(qpos=jnp.asarray(q, dtype)))(jnp.asarray(qpos, dtype))
+
+    def model_params(self, model):
+        dtype = jnp.result_type(float)
+        return jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), model)
+
+    def place(self, state):
+        # committed to the device like a rollout's outputs: feeding a returned state back into a jitted
+        # rollout then hits the same compiled program (uncommitted inputs compiled a second one)
+        return jax.device_put(state, jax.local_devices()[0])
+
+    # ------------------------------------------------------------------------------------ one period
+
+    def _model(self, mp):
+        """The model of one env: per-env fields only when they were drawn per env (static flag)."""
+        mx = self.mjx_model
+        if not mp.randomized:  # the static model: MJX keeps its model-only precomputations unbatched
+            return mx
+        return mx.replace(body_mass=mp.body_mass, body_ipos=mp.body_ipos, body_inertia=mp.body_inertia,
+                          dof_damping=mp.dof_damping, dof_frictionloss=mp.dof_frictionloss)
+
+    def measure(self, dx):
+        """(A, ...) measurements of one env's arms (vmap it for a batch)."""
+        ms = [measure_mjx(self.mjx_model, dx, arm) for arm in self.layout.arms]
+        return jax.tree_util.tree_map(lambda *x: jnp.stack(x), *ms)
+
+    def _sense(self, dx, mp):
+        mjx, mxi = mjx_module(), self._model(mp)
+        dx = mjx.fwd_position(mxi, dx)
+        return mjx.fwd_velocity(mxi, dx)
+
+    def _actuate(self, dx, mp, tau, wrench):
+        mjx, mxi, L = mjx_module(), self._model(mp), self.layout
+        ctrl = dx.ctrl.at[L.actuators.ravel()].set(tau.ravel().astype(dx.ctrl.dtype))
+        w = flange_xfrc(jnp, jnp.asarray(wrench, dx.xfrc_applied.dtype), dx.site_xpos[L.sites],
+                        dx.xipos[L.flange_bodies], dx.xmat[L.bases])
+        dx = dx.replace(ctrl=ctrl, xfrc_applied=dx.xfrc_applied.at[L.flange_bodies].set(w))
+        dx = mjx.fwd_actuation(mxi, dx)
+        dx = mjx.fwd_acceleration(mxi, dx)
+        dx = dx.replace(qacc=dx.qacc_smooth) if dx._impl.efc_J.size == 0 else mjx.solve(mxi, dx)
+        integ = mxi.opt.integrator
+        if integ == mujoco.mjtIntegrator.mjINT_EULER:
+            dx = mjx.euler(mxi, dx)
+        elif integ == mujoco.mjtIntegrator.mjINT_IMPLICITFAST:
+            dx = mjx.implicit(mxi, dx)
+        elif integ == mujoco.mjtIntegrator.mjINT_RK4:
+            dx = mjx.rungekutta4(mxi, mjx.forward(mxi, dx))
+        else:
+            raise NotImplementedError(f"integrator {integ}")
+        for _ in range(L.substeps - 1):
+            dx = mjx.step(mxi, dx)
+        return dx, self._contact_force_one(dx)
+
+    def step(self, physics, model, control, inputs):
+        dx = jax.vmap(self._sense)(physics, model)
+        meas = jax.vmap(self.measure)(dx)
+        tau, wrench, inputs, out = control(meas, inputs)
+        dx, cf = jax.vmap(self._actuate)(dx, model, tau, wrench)
+        return dx, cf, inputs, out
+
+    def contact_force(self, physics):
+        return jax.vmap(self._contact_force_one)(physics)
+
+    def _contact_force_one(self, dx):
+        """(A,) normal force of each arm's contacts with the table geoms [N] (pyramidal or elliptic cones)."""
+        L = self.layout
+        A = L.n_arms
+        c = dx._impl.contact
+        if not L.contacts or L.table_geoms.size == 0 or np.size(c.dim) == 0:
+            return jnp.zeros(A, dx.qpos.dtype)
+        with contextlib.redirect_stdout(io.StringIO()):
+            from mujoco.mjx._src import support  # no public per-contact force in MJX
+        geom_arm, table = jnp.asarray(L.geom_arm), jnp.asarray(L.table_geoms)
+        total = jnp.zeros(A, dx.qpos.dtype)
+        for dim in np.unique(c.dim):
+            f, idx = support.contact_force_dim(self.mjx_model, dx, int(dim))
+            g = c.geom[idx]
+            g1_table, g2_table = jnp.isin(g[:, 0], table), jnp.isin(g[:, 1], table)
+            other = jnp.where(g1_table, g[:, 1], g[:, 0])
+            onehot = (geom_arm[other][:, None] == jnp.arange(A)[None]) & (g1_table | g2_table)[:, None]
+            total = total + jnp.sum(onehot * f[:, :1], axis=0)
+        return total
+
+    # ------------------------------------------------------------------------------------ drivers
+
+    def loop(self, body, carry, n_steps: int, progress: Optional[str] = None):
+        return jax.lax.scan(body, carry, jnp.arange(n_steps))
+
+    def jit(self, fn):
+        return jax.jit(fn)
+
+    def compile(self, fn, *args):
+        t0 = time.perf_counter()
+        compiled = jax.jit(fn).lower(*args).compile()
+        return compiled, time.perf_counter() - t0
+
+    def checkpoint(self, fn):
+        return jax.checkpoint(fn)
+
+    def truncate(self, state, k, every: Optional[int]):
+        if not every:
+            return state
+        return jax.lax.cond(k % every == 0, jax.lax.stop_gradient, lambda c: c, state)
