@@ -19,20 +19,16 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from impedax.linalg import cholesky_solve
+from impedax.linalg import cholesky_solve, frobenius2, gram, spd_project
 
 
 def damped_pinv_transpose(jacobian, damping):
     """``pinv(J^T) = (J J^T + damping^2 I)^-1 J`` (6 x n), the reference library's damped pseudo-inverse."""
-    m = jacobian.shape[0]
-    a = jacobian @ jacobian.T + (damping * damping) * jnp.eye(m, dtype=jacobian.dtype)
-    return cholesky_solve(a, jacobian)
+    return cholesky_solve(gram(jacobian, damping * damping), jacobian)
 
 
 def project_damped(jacobian, tau0, damping):
-    m = jacobian.shape[0]
-    a = jacobian @ jacobian.T + (damping * damping) * jnp.eye(m, dtype=jacobian.dtype)
-    return tau0 - jacobian.T @ cholesky_solve(a, jacobian @ tau0)
+    return spd_project(jacobian, tau0, jnp.asarray(damping * damping, jacobian.dtype))
 
 
 def _row_space_basis(jacobian, rcond):
@@ -49,11 +45,9 @@ def project_exact(jacobian, tau0, rcond):
 
 def project_exact_cholesky(jacobian, tau0, rcond):
     m = jacobian.shape[0]
-    jjt = jacobian @ jacobian.T
     eps = max(float(rcond) ** 2, 10.0 * float(jnp.finfo(jacobian.dtype).eps))
-    mu = eps * jnp.trace(jjt) / m + jnp.finfo(jacobian.dtype).tiny ** 0.5
-    a = jjt + mu * jnp.eye(m, dtype=jacobian.dtype)
-    return tau0 - jacobian.T @ cholesky_solve(a, jacobian @ tau0)
+    mu = eps * frobenius2(jacobian) / m + jnp.finfo(jacobian.dtype).tiny ** 0.5  # frobenius2 = trace(J J^T)
+    return spd_project(jacobian, tau0, mu)
 
 
 def projector_exact(jacobian, rcond=1e-6):

@@ -1,0 +1,323 @@
+"""Kernel count of one compiled control step (the launch floor), read from XLA's optimised HLO.
+
+For each case the function is compiled with ``jax.jit(f).lower(...).compile()`` and ``as_text()`` is
+parsed: every instruction of the entry computation and of the computations it runs (while bodies and
+conditions, conditional branches, calls) that is not a parameter/constant/tuple/bitcast counts as one
+kernel (a GPU launch; a thunk on the CPU); fusions count once, whatever they contain. Reported per case:
+``kernels`` (the total), ``fusions``, ``library_calls`` (custom calls: LAPACK/cuSOLVER/cuBLAS..., and
+unfused ``dot``/``convolution``, which XLA runs through Eigen/cuBLAS), ``while_loops``, ``conditionals``,
+``other_unfused`` (copies, transposes, ... by opcode) and the custom-call targets.
+
+The CPU's HLO differs from a GPU's (XLA fuses differently), but library calls and unfused ops show up on
+both: the counts here track regressions in CI (``tests/test_kernels.py``), the GPU part measures both.
+
+Cases (float32, batch ``--batch``):
+
+- ``projector-damped`` / ``projector-exact-cholesky``: the nullspace projection alone (vmapped);
+- ``step-damped`` / ``step-exact-cholesky``: one batched ``impedax.step`` (``ControllerConfig(n_joints=7)``);
+- ``grad-projector-damped`` / ``grad-projector-exact-cholesky``: the reverse pass of the projection
+  (``jax.grad`` of the summed projected torque w.r.t. J and tau0);
+- ``mjx-step`` (``--mjx``): one closed-loop control step of the Panda Reach env on MJX
+  (``impedax.sim.rollout`` with ``n_steps=1``; solver 1 / 4 line-search iterations, contacts off).
+
+``--impl legacy`` runs the same cases with the projectors of commit 922ba4b (``J @ J.T`` and matrix-vector
+``dot`` s around the unrolled Cholesky, autodiff through the factorization), patched into
+``impedax.nullspace`` for the run: before/after side by side. ``--time`` also times each case in a
+``lax.scan`` of ``--steps`` steps (us per step; meaningful on a GPU).
+
+    python experiments/bench_kernels.py --out results/kernels
+    python experiments/bench_kernels.py --impl current,legacy --time --batches 1,1024,4096 --out ...   # GPU
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import sys
+from collections import Counter
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import _bench_common as bc  # noqa: E402
+
+CASES = ("projector-damped", "projector-exact-cholesky", "step-damped", "step-exact-cholesky",
+         "grad-projector-damped", "grad-projector-exact-cholesky")
+_TRIVIAL = {"parameter", "constant", "get-tuple-element", "tuple", "bitcast", "after-all", "partition-id",
+            "replica-id", "opt-barrier"}
+_LIBRARY = {"custom-call", "dot", "convolution", "fft", "triangular-solve", "cholesky"}
+_HEADER = re.compile(r"^(ENTRY\s+)?%?([\w.\-]+)\s.*\{\s*$")
+_OP = re.compile(r"^\s*(?:ROOT\s+)?%?[\w.\-]+\s*=\s*.*?\s([a-z][\w\-]*)\((.*)$")
+
+
+def _computations(text: str):
+    comps, entry, cur = {}, None, None
+    for line in text.splitlines():
+        if not line.startswith((" ", "\t")):
+            m = _HEADER.match(line)
+            if m:
+                cur = m.group(2)
+                comps[cur] = []
+                if m.group(1):
+                    entry = cur
+                continue
+            if line.startswith("}"):
+                cur = None
+                continue
+        if cur is not None:
+            m = _OP.match(line)
+            if m:
+                comps[cur].append((m.group(1), line))
+    return comps, entry
+
+
+def count_kernels(hlo_text: str) -> dict:
+    """Kernel counts of an optimised HLO module (``compiled.as_text()``); see the module docstring."""
+    comps, entry = _computations(hlo_text)
+    c = Counter()
+    other, targets, kinds = Counter(), Counter(), Counter()
+    seen = set()
+
+    def visit(name):
+        if name in seen or name not in comps:
+            return
+        seen.add(name)
+        for op, line in comps[name]:
+            if op in _TRIVIAL:
+                continue
+            c["kernels"] += 1
+            if op == "fusion":
+                c["fusions"] += 1
+                k = re.search(r"kind=(k\w+)", line)
+                kinds[k.group(1) if k else "?"] += 1
+            elif op in _LIBRARY:
+                c["library_calls"] += 1
+                t = re.search(r'custom_call_target="([^"]+)"', line)
+                targets[t.group(1) if t else op] += 1
+            elif op == "while":
+                c["while_loops"] += 1
+                for key in ("body", "condition"):
+                    m = re.search(key + r"=%?([\w.\-]+)", line)
+                    if m:
+                        visit(m.group(1))
+            elif op == "conditional":
+                c["conditionals"] += 1
+                for m in re.finditer(r"(?:branch_computations=\{([^}]*)\}|(?:true|false)_computation=%?([\w.\-]+))",
+                                     line):
+                    for n in (m.group(1) or m.group(2)).split(","):
+                        visit(n.strip().lstrip("%"))
+            elif op == "call":
+                m = re.search(r"to_apply=%?([\w.\-]+)", line)
+                if m:
+                    visit(m.group(1))
+            else:
+                c["other_unfused"] += 1
+                other[op] += 1
+
+    visit(entry)
+    out = {k: int(c[k]) for k in ("kernels", "fusions", "library_calls", "while_loops", "conditionals",
+                                  "other_unfused")}
+    out["library_targets"] = dict(targets)
+    out["other_ops"] = dict(other)
+    out["fusion_kinds"] = dict(kinds)
+    return out
+
+
+# ------------------------------------------------------------------------------------------- legacy (922ba4b)
+
+def _legacy_cholesky_solve(a, b):
+    """The unrolled Cholesky solve of commit 922ba4b (sqrt + divide per pivot, stacked in and out)."""
+    import jax.numpy as jnp
+
+    m = a.shape[-1]
+    tiny = jnp.finfo(a.dtype).tiny ** 0.5
+    vec = b.ndim == 1
+    cols = b[:, None] if vec else b
+    L = [[None] * m for _ in range(m)]
+    inv_diag = [None] * m
+    for j in range(m):
+        s = a[j, j] - sum(L[j][k] * L[j][k] for k in range(j)) if j else a[j, j]
+        d = jnp.sqrt(jnp.maximum(s, tiny))
+        L[j][j] = d
+        inv_diag[j] = 1.0 / d
+        for i in range(j + 1, m):
+            s = a[i, j] - sum(L[i][k] * L[j][k] for k in range(j)) if j else a[i, j]
+            L[i][j] = s * inv_diag[j]
+    y = [None] * m
+    for i in range(m):
+        s = cols[i] - sum(L[i][k] * y[k] for k in range(i)) if i else cols[i]
+        y[i] = s * inv_diag[i]
+    x = [None] * m
+    for i in reversed(range(m)):
+        s = y[i] - sum(L[k][i] * x[k] for k in range(i + 1, m)) if i < m - 1 else y[i]
+        x[i] = s * inv_diag[i]
+    out = jnp.stack(x, axis=0)
+    return out[:, 0] if vec else out
+
+
+def _legacy_project_damped(jacobian, tau0, damping):
+    import jax.numpy as jnp
+
+    m = jacobian.shape[0]
+    a = jacobian @ jacobian.T + (damping * damping) * jnp.eye(m, dtype=jacobian.dtype)
+    return tau0 - jacobian.T @ _legacy_cholesky_solve(a, jacobian @ tau0)
+
+
+def _legacy_project_exact_cholesky(jacobian, tau0, rcond):
+    import jax.numpy as jnp
+
+    m = jacobian.shape[0]
+    jjt = jacobian @ jacobian.T
+    eps = max(float(rcond) ** 2, 10.0 * float(jnp.finfo(jacobian.dtype).eps))
+    mu = eps * jnp.trace(jjt) / m + jnp.finfo(jacobian.dtype).tiny ** 0.5
+    a = jjt + mu * jnp.eye(m, dtype=jacobian.dtype)
+    return tau0 - jacobian.T @ _legacy_cholesky_solve(a, jacobian @ tau0)
+
+
+class use_impl:
+    """Context manager: ``"legacy"`` patches the 922ba4b projectors into ``impedax.nullspace``."""
+
+    def __init__(self, impl: str):
+        self.impl = impl
+
+    def __enter__(self):
+        from impedax import nullspace as ns
+
+        self.saved = (ns.project_damped, ns.project_exact_cholesky)
+        if self.impl == "legacy":
+            ns.project_damped, ns.project_exact_cholesky = _legacy_project_damped, _legacy_project_exact_cholesky
+        elif self.impl != "current":
+            raise ValueError(f"unknown impl {self.impl!r}")
+        return self
+
+    def __exit__(self, *exc):
+        from impedax import nullspace as ns
+
+        ns.project_damped, ns.project_exact_cholesky = self.saved
+        return False
+
+
+# ------------------------------------------------------------------------------------------------ cases
+
+def _config(mode: str):
+    import impedax as ix
+
+    ns_mode, _, solver = mode.partition("-")
+    return ix.ControllerConfig(n_joints=7, nullspace=ns_mode, exact_solver=solver or "svd")
+
+
+def build_case(case: str, batch: int):
+    """``(fn, args, scan_fn)``: the jittable function of a case, its arguments, and a ``steps -> fn`` that
+    runs it ``steps`` times in a ``lax.scan`` (for ``--time``; the inputs change per step)."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    import impedax as ix
+    from impedax import nullspace as ns
+
+    if case == "mjx-step":
+        return _mjx_case(batch)
+    kind, _, mode = case.partition("-")
+    if kind == "grad":
+        kind, _, mode = mode.partition("-")
+        kind = "grad-" + kind
+    config = _config(mode)
+    if kind == "step":
+        from bench_batched import make_inputs
+
+        s, m, c = make_inputs(config, batch)
+
+        def f(s, m, c):
+            tau, s, _ = ix.step(config, s, m, c)
+            return tau, s
+
+        def scan(steps):
+            def run(s, m, c):
+                def body(carry, k):
+                    s, dq = carry
+                    tau, s, _ = ix.step(config, s, m.replace(dq=dq, jacobian=m.jacobian * (1.0 + 1e-6 * k)), c)
+                    return (s, 0.999 * dq + 1e-4 * tau), None
+                return jax.lax.scan(body, (s, m.dq), jnp.arange(steps, dtype=jnp.float32))[0]
+            return run
+        return f, (s, m, c), scan
+    rng = np.random.default_rng(0)
+    J = jnp.asarray(rng.normal(size=(batch, 6, 7)), jnp.float32)
+    t0 = jnp.asarray(rng.normal(size=(batch, 7)), jnp.float32)
+
+    def proj(J, t0):
+        return jax.vmap(lambda j, t: ns.project(config.nullspace, j, t, damping=config.pinv_damping,
+                                                rcond=config.rcond, exact_solver=config.exact_solver))(J, t0)
+
+    f = proj if kind == "projector" else jax.grad(lambda J, t0: jnp.sum(proj(J, t0) ** 2), argnums=(0, 1))
+
+    def scan(steps):
+        def run(J, t0):
+            def body(t, k):
+                out = f(J * (1.0 + 1e-6 * k), t)
+                return 0.999 * t + 1e-4 * (out if kind == "projector" else out[1]), None
+            return jax.lax.scan(body, t0, jnp.arange(steps, dtype=jnp.float32))[0]
+        return run
+    return f, (J, t0), scan
+
+
+def _mjx_case(batch: int):
+    import jax
+
+    import impedax.robots as robots
+    import impedax.sim as sim
+
+    env = sim.Env(robots.load("panda"), task=sim.Reach(), backend="mjx", contacts=False, solver_iterations=1,
+                  ls_iterations=4)
+    state = env.reset(jax.random.PRNGKey(0), batch)
+
+    def f(st):
+        return sim.rollout(env, st, n_steps=1, record=(), metrics=False, jit=False)[0]
+
+    def scan(steps):
+        return lambda st: sim.rollout(env, st, n_steps=steps, record=(), metrics=False, jit=False)[0]
+    return f, (state,), scan
+
+
+def measure(case: str, batch: int, impl: str = "current", time_steps: int = 0) -> dict:
+    """Counts (and, with ``time_steps``, us per step in a scan) of one case."""
+    import jax
+
+    with use_impl(impl):
+        f, args, scan = build_case(case, batch)
+        compiled = jax.jit(f).lower(*args).compile()
+        row = dict(case=case, impl=impl, batch=batch, **count_kernels(compiled.as_text()))
+        if time_steps:
+            run = jax.jit(scan(time_steps)).lower(*args).compile()
+            t = bc.timeit(lambda: run(*args), repeat=5, min_time=0.3, sync=bc.block)
+            row.update(scan_steps=time_steps, scan_us_per_step=t * 1e6 / time_steps)
+    return row
+
+
+def main():
+    p = bc.parser(__doc__.split("\n")[0], "results/kernels")
+    p.add_argument("--cases", default=",".join(CASES), help="comma-separated (default: %(default)s)")
+    p.add_argument("--mjx", action="store_true", help="add the mjx-step case (compiles an MJX step)")
+    p.add_argument("--impl", default="current", help="current,legacy (legacy: the 922ba4b projectors)")
+    p.add_argument("--batches", default="64", help="comma-separated batch sizes (default 64)")
+    p.add_argument("--time", action="store_true", help="also time each case in a lax.scan")
+    p.add_argument("--steps", type=int, default=None, help="scan length for --time (default 1000; mjx 100)")
+    a = p.parse_args()
+    cases = [c for c in a.cases.split(",") if c] + (["mjx-step"] if a.mjx else [])
+    info = bc.machine_info()
+    rows = []
+    cols = ["case", "impl", "batch", "kernels", "fusions", "library_calls", "while_loops", "conditionals",
+            "other_unfused"] + (["scan_us_per_step"] if a.time else [])
+    for case in cases:
+        for B in (int(x) for x in a.batches.split(",")):
+            for impl in a.impl.split(","):
+                steps = (a.steps or (100 if case == "mjx-step" else 1000)) if a.time else 0
+                row = measure(case, B, impl, steps)
+                rows.append(row)
+                print(bc.table([row], cols), flush=True)
+                bc.write_json(a.out, "kernels_partial", dict(machine=info, rows=rows, partial=True), quiet=True)
+    title = f"kernels of one compiled step, float32, {info['device_kind']} ({info['backend']}), jax {info['jax']}"
+    print(bc.table(rows, cols, title))
+    bc.write_json(a.out, "kernels", dict(machine=info, rows=rows))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,41 @@
+"""The launch floor in CI: kernel counts of one compiled control step (optimised CPU HLO, float32, batch 64)
+stay at or below committed ceilings (experiments/bench_kernels.py; GPU counts come from its GPU part).
+
+Ceilings: the counts measured when they were set, plus a small margin for XLA version drift. A change that
+adds a library call (dot, LAPACK custom call), a loop or many unfused kernels to the step fails here; lower
+the ceiling when a change brings a count down.
+"""
+
+import pytest
+
+from experiments import bench_kernels as bk
+
+# case: {count: ceiling}; measured (jax 0.10.2 CPU): projector 21 fusions / 0 library calls, step 61 / 3,
+# reverse pass of the projector 37-38 / 0 (922ba4b's projectors: 3, 6 and 7 library calls, 94-123 kernels)
+CEILINGS = {
+    "projector-damped": dict(kernels=24, library_calls=0, while_loops=0, other_unfused=0),
+    "projector-exact-cholesky": dict(kernels=24, library_calls=0, while_loops=0, other_unfused=0),
+    "step-exact-cholesky": dict(kernels=75, library_calls=3, while_loops=0, other_unfused=2),
+    "grad-projector-exact-cholesky": dict(kernels=44, library_calls=0, while_loops=0, other_unfused=0),
+}
+
+
+@pytest.mark.parametrize("case", sorted(CEILINGS))
+def test_kernel_counts_within_ceilings(case):
+    row = bk.measure(case, batch=64)
+    over = {k: (row[k], c) for k, c in CEILINGS[case].items() if row[k] > c}
+    assert not over, f"{case}: counts above their ceilings (got, ceiling): {over}; full row: {row}"
+
+
+def test_counter_sees_library_calls_and_loops():
+    """The counter itself: the 922ba4b projector (dots) and an SVD (LAPACK custom call) exceed the ceilings."""
+    import jax
+    import jax.numpy as jnp
+
+    legacy = bk.measure("projector-damped", batch=64, impl="legacy")
+    assert legacy["library_calls"] == 3 and legacy["library_calls"] > CEILINGS["projector-damped"]["library_calls"]
+
+    def f(x):
+        return jax.lax.fori_loop(0, 3, lambda i, y: jnp.linalg.svd(y, compute_uv=False)[..., None] * y, x)
+    c = bk.count_kernels(jax.jit(f).lower(jnp.ones((4, 6, 6))).compile().as_text())
+    assert c["while_loops"] == 1 and c["library_calls"] >= 1, c
