@@ -6,7 +6,11 @@ Rows, each timed per call (``perf_counter_ns`` around one call, torque back as a
 - ``pytree-jit``: ``jax.jit(impedax.step)`` on a ``Measurement`` built from NumPy arrays each call;
 - ``realtime``: ``impedax.realtime.RealtimeController.step`` (AOT-compiled over packed vectors);
 - ``urdf-pytree-jit``: ``jax.jit`` of ``chain.measure`` + ``impedax.step`` from ``q, dq`` (Panda URDF);
-- ``urdf-realtime``: ``RealtimeController.from_chain(...).step_joints(q, dq)``.
+- ``urdf-realtime``: ``RealtimeController.from_chain(...).step_joints(q, dq)`` (kinematics only: the
+  robot's firmware compensates gravity, ``nullspace="damped"``);
+- ``urdf-dyn-pytree-jit``, ``urdf-dyn-realtime``: the same two with the chain's dynamics compiled in
+  (``nullspace="dynamic"`` on the CRBA mass matrix, ``compensate_bias=True`` on the RNEA bias), the case of a
+  robot without firmware gravity compensation; ``--no-dynamics`` leaves them out.
 
 Each row is measured twice, in two child processes: with JAX's asynchronous CPU dispatch (the default)
 and without it (``jax_cpu_enable_async_dispatch=False``, a process-global flag). Reported: p50/p99/p99.9/max
@@ -15,6 +19,7 @@ fraction of the 1 ms (Franka FCI / KUKA FRI) and 0.3 ms budgets. Goal: p99 < 50 
 
     python experiments/bench_latency.py --out results/           # 100 000 calls per row
     python experiments/bench_latency.py --quick --out /tmp/lat   # 5 000 calls per row
+    python experiments/bench_latency.py --no-dynamics           # without the urdf-dyn-* rows
 """
 
 from __future__ import annotations
@@ -54,7 +59,7 @@ def _timed(fn, calls: int, warmup: int = 2000):
                 p999=float(np.percentile(us, 99.9)), max=float(us.max()), mean=float(us.mean()), calls=calls)
 
 
-def child(mode: str, calls: int, x64: bool) -> dict:
+def child(mode: str, calls: int, x64: bool, dynamics: bool = True) -> dict:
     import jax
 
     from impedax.realtime import configure_cpu_for_latency
@@ -160,22 +165,52 @@ def child(mode: str, calls: int, x64: bool) -> dict:
             return rcc.step_joints(m[0], m[1])
 
         rows.append(dict(name="urdf-realtime", **_timed(f_urt, calls)))
+    diff_dyn = None
+    if chain is not None and dynamics and chain.has_inertials:
+        cfg_dyn = cfg.replace(nullspace="dynamic", compensate_bias=True)
+        dyn_step = jax.jit(lambda s, q, dq, c: ix.step(cfg_dyn, s, chain.measure(q, dq), c))
+        st = [ix.init(cfg_dyn, cmd)]
+
+        def f_dpytree():
+            m = meas[it[0] & (K - 1)]
+            it[0] += 1
+            tau, st[0], _ = dyn_step(st[0], m[0], m[1], cmd)
+            return np.asarray(tau)
+
+        rows.append(dict(name="urdf-dyn-pytree-jit", **_timed(f_dpytree, calls)))
+        rcd = RealtimeController.from_chain(chain, cfg_dyn, cmd)
+
+        def f_drt():
+            m = meas[it[0] & (K - 1)]
+            it[0] += 1
+            return rcd.step_joints(m[0], m[1])
+
+        rows.append(dict(name="urdf-dyn-realtime", **_timed(f_drt, calls)))
+        # agreement: the AOT executable vs jit(chain.measure + impedax.step) from the same state
+        rcd.reset()
+        s, diff_dyn = ix.init(cfg_dyn, cmd), 0.0
+        for k in range(200):
+            q, dq = meas[k % K][:2]
+            t_ref, s, _ = dyn_step(s, q, dq, cmd)
+            diff_dyn = max(diff_dyn, float(np.max(np.abs(rcd.step_joints(q, dq) - np.asarray(t_ref, float)))))
     for r in rows:
         r["dispatch"] = mode
     return dict(rows=rows, max_abs_diff_numpy_vs_impedax=diff_np, max_abs_diff_realtime_vs_impedax=diff_rt,
-                dtype=str(dtype))
+                max_abs_diff_dyn_realtime_vs_impedax=diff_dyn, dtype=str(dtype))
 
 
 def main():
     p = bc.parser(__doc__.split("\n")[0], "results/latency")
     p.add_argument("--calls", type=int, default=None, help="timed calls per row (default 100000; --quick 5000)")
     p.add_argument("--x64", action="store_true", help="float64 (jax_enable_x64); default: JAX's float32")
+    p.add_argument("--no-dynamics", action="store_true",
+                   help="leave out the urdf-dyn-* rows (dynamic nullspace + bias compensation from the URDF)")
     p.add_argument("--child", choices=("async", "sync"), help=argparse_suppress())
     p.add_argument("--child-out", help=argparse_suppress())
     a = p.parse_args()
     calls = a.calls or (5000 if a.quick else 100_000)
     if a.child:
-        res = child(a.child, calls, a.x64)
+        res = child(a.child, calls, a.x64, not a.no_dynamics)
         with open(a.child_out, "w") as f:
             json.dump(res, f)
         return
@@ -186,6 +221,8 @@ def main():
             cmd = [sys.executable, __file__, "--child", mode, "--child-out", out, "--calls", str(calls)]
             if a.x64:
                 cmd.append("--x64")
+            if a.no_dynamics:
+                cmd.append("--no-dynamics")
             subprocess.run(cmd, check=True)
             with open(out) as f:
                 results[mode] = json.load(f)
@@ -206,7 +243,9 @@ def main():
     for mode in ("async", "sync"):
         print(f"[{mode}] max |tau| difference to impedax.step over 200 steps: numpy "
               f"{results[mode]['max_abs_diff_numpy_vs_impedax']:.3g}, realtime "
-              f"{results[mode]['max_abs_diff_realtime_vs_impedax']:.3g} Nm")
+              f"{results[mode]['max_abs_diff_realtime_vs_impedax']:.3g} Nm"
+              + ("" if results[mode].get("max_abs_diff_dyn_realtime_vs_impedax") is None else
+                 f", urdf-dyn-realtime {results[mode]['max_abs_diff_dyn_realtime_vs_impedax']:.3g} Nm"))
     bc.write_json(a.out, "latency", dict(machine=info, calls=calls, x64=a.x64, goal_p99_us=GOAL_P99_US,
                                          budgets_us=BUDGETS_US, rows=rows,
                                          agreement={m: {k: v for k, v in r.items() if k.startswith("max_abs")}
