@@ -44,11 +44,38 @@ def test_version(capsys):
     (["bench", "nosuch"], "unknown benchmark"),
     (["tune", "--backend", "mujoco"], "not differentiable"),
     (["tune", "--eval-envs", "-1"], "--eval-envs must be >= 0"),
+    (["demo", "--delta-tau-max", "0"], "--delta-tau-max: expected a finite number > 0"),
 ])
 def test_bad_arguments_exit_2(argv, msg, capsys):
     assert cli.main(argv) == 2
     err = capsys.readouterr().err
     assert "error" in err and msg in err
+
+
+@pytest.mark.parametrize("cfg, msg", [
+    ({"envs": "many"}, "envs: expected a positive integer"),
+    ({"envs": [2, 3]}, "envs takes one value"),
+    ({"steps": True}, "steps: expected one value"),
+    ({"stiffness": {"k": 1}}, "stiffness: expected a list of values"),
+    ({"force": [1, 2]}, "force takes 3 values"),
+    ({"robot": "ur5"}, "robot: invalid choice"),
+    ({"filter": [0.5, [1]]}, "filter takes one value"),
+    ({"delta_tau_max": 0}, "delta_tau_max: expected a finite number > 0"),
+])
+def test_config_value_errors_name_the_key(tmp_path, capsys, cfg, msg):
+    j = tmp_path / "c.json"
+    j.write_text(json.dumps(cfg))
+    assert cli.main(["demo", "--config", str(j)]) == 2
+    err = capsys.readouterr().err
+    assert msg in err and "unrecognized arguments" not in err, err
+
+
+def test_gains_file_unknown_key_exit_2(tmp_path, capsys):
+    g = tmp_path / "g.json"
+    g.write_text(json.dumps({"stiffnes": [500] * 6, "nullspace_stiffness": 5.0}))  # misspelt
+    assert cli.main(["demo", "--gains", str(g), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert "unknown key(s) ['stiffnes']" in err and "valid keys" in err
 
 
 def test_bad_gains_file_exit_2(tmp_path, capsys):
@@ -137,10 +164,28 @@ def test_demo_iiwa_wipe_plots_contact_force(tmp_path):
 
 
 def test_demo_hold_with_force_prints_hookes_law(tmp_path, capsys):
-    assert cli.main(["demo", "--task", "hold", "--force", "0", "0", "10", "--stiffness", "400", "40", "--envs", "1",
-                     "--steps", "20", "--out", str(tmp_path)]) == 0
+    """The printed expectation equals F/K computed here (the world force in the arm's root frame over the
+    stiffness), and the flange really settles there (the printed and the recorded displacement)."""
+    import re
+
+    import mujoco
+
+    from impedax import robots
+
+    F, K = np.array([3.0, 0.0, 10.0]), 400.0
+    assert cli.main(["demo", "--task", "hold", "--force", *map(str, F), "--stiffness", str(K), "40", "--envs", "1",
+                     "--steps", "2500", "--out", str(tmp_path)]) == 0
     line = next(ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("Hooke's law"))
-    assert "|F / K| = 25.000 mm expected" in line  # 10 N / 400 N/m
+    expected, got = (float(x) * 1e-3 for x in re.findall(r"([0-9.]+) mm", line))
+    robot = robots.load("panda")
+    d = mujoco.MjData(robot.model)
+    mujoco.mj_kinematics(robot.model, d)
+    rot = d.xmat[robot.arm.base_body_id].reshape(3, 3)
+    f_over_k = np.linalg.norm(rot.T @ F / K)  # an isotropic translational stiffness: |R^T F| / K
+    assert abs(expected - f_over_k) < 1e-6, (expected, f_over_k)
+    recorded = json.loads((tmp_path / "metrics.json").read_text())["per_env"]["final_displacement"][0]
+    assert abs(got - recorded) < 1e-6
+    assert abs(recorded / f_over_k - 1.0) < 0.03, (recorded, f_over_k)  # settled at F/K
 
 
 def test_runtime_failure_exit_1(tmp_path, monkeypatch, capsys):
@@ -156,7 +201,8 @@ def test_runtime_failure_exit_1(tmp_path, monkeypatch, capsys):
 
 
 def test_chunked_metrics_equal_one_rollout():
-    """The MJX path's piecewise rollout merges metrics exactly (checked on the deterministic C engine)."""
+    """The MJX path's piecewise rollout (sim.rollout_pieces) has the metrics of one rollout (checked on the
+    deterministic C engine)."""
     import jax
 
     from impedax import robots, sim
@@ -164,14 +210,14 @@ def test_chunked_metrics_equal_one_rollout():
     env = sim.Env(robots.load("panda", scene="table"), task=sim.Wipe(move_start=0.05, score_start=0.05),
                   backend="mujoco")
     st = env.reset(jax.random.PRNGKey(1), 2)
-    rec = cli._FORCE_KEYS
-    _, _, full = sim.rollout(env, st, sim.impedance_policy, sim.Gains.wiping(), 120, record=rec)
-    s1, t1, m1 = sim.rollout(env, st, sim.impedance_policy, sim.Gains.wiping(), 60, record=rec)
-    _, t2, m2 = sim.rollout(env, s1, sim.impedance_policy, sim.Gains.wiping(), 60, record=rec)
-    merged = cli._merge_metrics(env, [m1, m2], [t1, t2])
-    assert set(merged) == set(full)
+    rec = ("active", "commanded_force", "contact_force")
+    _, t_full, full = sim.rollout(env, st, sim.impedance_policy, sim.Gains.wiping(), 120, record=rec)
+    _, t_merged, merged, times = sim.rollout_pieces(env, st, sim.impedance_policy, sim.Gains.wiping(), 120, 2, rec)
+    assert set(merged) == set(full) and len(times) == 2
     for k in full:
         np.testing.assert_allclose(merged[k], np.asarray(full[k]), rtol=2e-5, atol=1e-7, err_msg=k)
+    for k in rec:
+        np.testing.assert_array_equal(t_merged[k], t_full[k])
     assert np.asarray(full["force_error"]).max() > 0  # the force terms were exercised
 
 
@@ -220,8 +266,8 @@ def test_tune_command_wiring(tmp_path, monkeypatch, capsys):
     assert seen["backend"] == "mjx" and seen["iters"] == 1 and seen["n_steps"] == 30 and seen["batch"] == 2
     assert seen["n_iters"] == 2
     np.testing.assert_allclose(seen["k0"], [300, 300, 300, 30, 30, 30], rtol=1e-5)  # --stiffness is the start
-    g = json.loads((out / "gains.json").read_text())["gains"]
-    assert g["stiffness"][0] == 800.0
+    assert float(tuning.load_gains(out / "gains.json").stiffness[0]) == 800.0  # one gains format
+    assert json.loads((out / "gains.json").read_text())["meta"]["gains"]["stiffness"][0] == 800.0
     m = json.loads((out / "metrics.json").read_text())
     assert m["initial_gains"]["stiffness"][0] == 300.0 and m["tuned_gains"]["stiffness"][0] == 800.0
     assert set(m["held_out"]) == {"initial", "tuned"}
