@@ -337,3 +337,59 @@ def test_mjx_matches_c_backend_closed_loop(panda):
     for k in rec:
         np.testing.assert_allclose(np.asarray(tx[k]), tc[k], atol=1e-4, rtol=0, err_msg=k)
     np.testing.assert_allclose(np.asarray(mx["energy"]), np.asarray(mc["energy"]), rtol=1e-3)
+
+
+@pytest.mark.slow
+def test_mjx_matches_c_backend_in_contact():
+    """Wiping in contact (the tool pad pressed on the table with 10 N, sliding at 0.1 m/s) on MJX and on
+    MuJoCo C from the same state, float64, both solvers converged (100 / 50 iterations): contact force within
+    5e-3 N of C's, pose and joints within 1e-6. The C run first settles the arm on the table (2.5 s); its
+    state at that instant (physics, controller, task, time, keys) is handed to MJX."""
+    import jax.numpy as jnp
+
+    robot = wiping_robot()
+    task = Wipe(normal_force=10.0, speed=0.1, length=0.15, move_start=2.5, score_start=2.5)
+    kw = dict(task=task, solver_iterations=100, ls_iterations=50)
+    c, x = Env(robot, backend="mujoco", **kw), Env(robot, backend="mjx", **kw)
+    g = Gains.wiping()
+    settled, _, _ = rollout(c, c.reset(KEY, 1), params=g, n_steps=2500, record=(), metrics=False)
+    sx = x.reset(KEY, 1)
+    ph = settled.physics
+    dx = sx.physics.replace(qpos=jnp.asarray(ph.qpos), qvel=jnp.asarray(ph.qvel),
+                            qacc_warmstart=jnp.asarray(ph.qacc_warmstart), time=jnp.asarray(ph.time))
+    to_jnp = lambda t: jax.tree_util.tree_map(jnp.asarray, t)  # noqa: E731
+    sx = sx.replace(physics=dx, controller=to_jnp(settled.controller), task=to_jnp(settled.task),
+                    time=jnp.asarray(settled.time), contact_force=jnp.asarray(settled.contact_force),
+                    key=jnp.asarray(settled.key))
+    n, rec = 150, ("position", "orientation", "q", "tau", "contact_force")
+    _, tc, _ = rollout(c, settled, params=g, n_steps=n, record=rec, metrics=False)
+    _, tx, _ = rollout(x, sx, params=g, n_steps=n, record=rec, metrics=False)
+    f = tc["contact_force"][:, 0, 0]
+    assert np.all(f > 5.0) and np.all(f < 15.0), (f.min(), f.max())  # in contact at every step
+    assert tc["position"][-1, 0, 0, 1] - tc["position"][0, 0, 0, 1] > 2e-4  # it slides along y (filtered start)
+    np.testing.assert_allclose(np.asarray(tx["contact_force"]), tc["contact_force"], atol=5e-3, rtol=0)
+    for k in ("position", "orientation", "q"):
+        np.testing.assert_allclose(np.asarray(tx[k]), tc[k], atol=1e-6, rtol=0, err_msg=k)
+    np.testing.assert_allclose(np.asarray(tx["tau"]), tc["tau"], atol=1e-3, rtol=0)
+
+
+def test_nan_metric_counts_any_step():
+    """``nan`` flags an env with a non-finite torque (or q, dq, flange position) at ANY step, also when the
+    last step is finite again; the other envs stay clean."""
+    from impedax.sim import metrics as M
+
+    B, A, n, T = 3, 1, 7, 5
+    acc = M.init(B, jnp.float64)
+    rng = np.random.default_rng(0)
+    for k in range(T):
+        out = {key: jnp.asarray(rng.normal(size=(B, A) + s) * 0.01) for key, s in
+               (("tracking_error", (6,)), ("tau", (n,)), ("tau_controller", (n,)), ("dq", (n,)), ("q", (n,)),
+                ("position", (3,)), ("jacobian", (6, n)))}
+        out.update(active=jnp.zeros((B, A)), contact_force=jnp.zeros((B, A)), commanded_force=jnp.zeros((B, A)))
+        if k == 2:
+            out["tau"] = out["tau"].at[0, 0, 3].set(jnp.nan)  # env 0: one NaN torque mid-rollout
+            out["dq"] = out["dq"].at[1, 0, 0].set(jnp.inf)  # env 1: one infinite joint velocity
+        acc = M.update(acc, out, out["tau_controller"], 1e-3, jnp.ones((A, n)) * 80.0, 1.0, jnp.zeros((A, 3)))
+    m = M.finish(acc, lambda mm: mm["final_position_error"] < 1.0)
+    np.testing.assert_array_equal(np.asarray(m["nan"]), [1.0, 1.0, 0.0])
+    assert np.all(np.isfinite(np.asarray(m["final_position_error"])))  # the last step is finite

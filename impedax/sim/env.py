@@ -129,6 +129,7 @@ class Env:
     _dadr = property(lambda self: self.layout.dof_adr)
     _act = property(lambda self: self.layout.actuators)
     _flange_body = property(lambda self: self.layout.flange_bodies)
+    _mjx = property(lambda self: getattr(self.engine, "_mx", None))  # the built mjx.Model, or None
 
     @property
     def model_randomized(self) -> bool:
