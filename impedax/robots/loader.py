@@ -301,6 +301,36 @@ def _retag_own_bit(spec: mujoco.MjSpec, prefix: str, bit: int) -> None:
 
 # ----------------------------------------------------------------------------------------------- public API
 
+#: Collision bits of environment geoms (``contype``) and the friction of the ``"table"`` scene's table.
+ENV_CONTYPE, TABLE_FRICTION = _ENV_CONTYPE, _TABLE_FRICTION
+
+
+def scene_spec(name: str, scene: Optional[str] = "floor", *, timestep: float = 0.001):
+    """The uncompiled ``mujoco.MjSpec`` of an embedded single-arm robot in ``scene`` (None, "floor" or
+    "table"), for adding bodies before compiling (e.g. a tool: :func:`impedax.sim.wiping_robot`).
+
+    Returns ``(spec, scene_info, default_site)``; compile with :func:`compile_robot`."""
+    if name not in _FILES:
+        raise ValueError(f"unknown robot {name!r}; available robots: {', '.join(ROBOTS)}")
+    if scene not in (None, "floor", "table"):
+        raise ValueError(f"scene_spec builds the single-arm scenes None, 'floor', 'table', not {scene!r}")
+    file, default_site = _FILES[name]
+    spec = mujoco.MjSpec.from_file(str(ASSETS / file))
+    _set_options(spec, timestep)
+    info: dict = {}
+    if scene in ("floor", "table"):
+        _add_floor(spec)
+    if scene == "table":
+        info.update(_add_table(spec, *_TABLE[name]))
+    return spec, info, default_site
+
+
+def compile_robot(spec: mujoco.MjSpec, name: str, scene: Optional[str], site: str, scene_info: dict) -> "Robot":
+    """Compile ``spec`` (from :func:`scene_spec`) into a single-arm :class:`Robot` with end-effector ``site``."""
+    m = spec.compile()
+    return Robot(name=name, scene=scene, model=m, arms=(_make_arm(m, name, site),), scene_info=dict(scene_info))
+
+
 
 def load(name: str, scene: Optional[str] = "floor", *, timestep: float = 0.001, site: Optional[str] = None) -> Robot:
     """Compile an embedded robot in a scene.
@@ -326,14 +356,8 @@ def load(name: str, scene: Optional[str] = "floor", *, timestep: float = 0.001, 
     info: dict = {}
 
     if scene != "pair":
-        spec = mujoco.MjSpec.from_file(path)
-        _set_options(spec, timestep)
-        if scene in ("floor", "table"):
-            _add_floor(spec)
-        if scene == "table":
-            info.update(_add_table(spec, *_TABLE[name]))
-        m = spec.compile()
-        return Robot(name=name, scene=scene, model=m, arms=(_make_arm(m, name, site),), scene_info=info)
+        spec, info, _ = scene_spec(name, scene, timestep=timestep)
+        return compile_robot(spec, name, scene, site, info)
 
     spec = mujoco.MjSpec()
     spec.modelname = f"{name}_pair"

@@ -48,15 +48,11 @@ def wiping_robot(name: str = "panda", *, tool_length: float = TOOL_LENGTH, tip_r
     Raises:
       ValueError: unknown robot or non-positive sizes.
     """
-    if name not in _loader._FILES:
+    if name not in _loader.ROBOTS:
         raise ValueError(f"unknown robot {name!r}; available robots: {', '.join(_loader.ROBOTS)}")
     if not (tool_length > 0 and 0 < tip_radius <= tool_length / 2 and tool_mass > 0):
         raise ValueError("tool_length > 0, 0 < tip_radius <= tool_length / 2 and tool_mass > 0 are required")
-    file, site = _loader._FILES[name]
-    spec = mujoco.MjSpec.from_file(str(_loader.ASSETS / file))
-    _loader._set_options(spec, timestep)
-    _loader._add_floor(spec)
-    info = dict(_loader._add_table(spec, *_loader._TABLE[name]))
+    spec, info, site = _loader.scene_spec(name, "table", timestep=timestep)
     flange = next(s for s in spec.sites if s.name == site)
     body = flange.parent.add_body(name="tool", pos=list(flange.pos), quat=list(flange.quat), mass=float(tool_mass),
                                   ipos=[0.0, 0.0, tool_length / 2],
@@ -65,9 +61,8 @@ def wiping_robot(name: str = "panda", *, tool_length: float = TOOL_LENGTH, tip_r
                   pos=[0.0, 0.0, (tool_length - tip_radius) / 2], contype=0, conaffinity=0, group=1, density=0,
                   rgba=[0.3, 0.3, 0.35, 1])
     body.add_geom(name="tool_tip", type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[tip_radius, 0, 0],
-                  pos=[0.0, 0.0, tool_length - tip_radius], contype=0, conaffinity=_loader._ENV_CONTYPE,
+                  pos=[0.0, 0.0, tool_length - tip_radius], contype=0, conaffinity=_loader.ENV_CONTYPE,
                   density=0, priority=1, solref=list(map(float, pad_solref)), solimp=list(map(float, pad_solimp)),
-                  friction=list(_loader._TABLE_FRICTION), condim=3, rgba=[0.2, 0.5, 0.9, 1])
-    m = spec.compile()
+                  friction=list(_loader.TABLE_FRICTION), condim=3, rgba=[0.2, 0.5, 0.9, 1])
     info.update(tool_length=float(tool_length), tip_radius=float(tip_radius), tool_geom="tool_tip")
-    return _loader.Robot(name=name, scene="table", model=m, arms=(_loader._make_arm(m, name, site),), scene_info=info)
+    return _loader.compile_robot(spec, name, "table", site, info)
