@@ -393,3 +393,26 @@ def test_nan_metric_counts_any_step():
     m = M.finish(acc, lambda mm: mm["final_position_error"] < 1.0)
     np.testing.assert_array_equal(np.asarray(m["nan"]), [1.0, 1.0, 0.0])
     assert np.all(np.isfinite(np.asarray(m["final_position_error"])))  # the last step is finite
+
+
+def test_task_registry():
+    """Names map to tasks that own their scene, gains and loss; the tuning set-ups build complete envs."""
+    from impedax.sim import tasks
+
+    assert {"hold", "reach", "circle", "teach", "wipe", "panda_track", "iiwa_track", "panda_wipe"} <= set(tasks.names())
+    with pytest.raises(ValueError, match="unknown task 'nosuch'; registered: hold"):
+        tasks.get("nosuch")
+    with pytest.raises(ValueError, match="already registered"):
+        tasks.register("reach", Reach)
+    assert tasks.get("wipe").task_class.scene == "table" and tasks.get("wipe").make_task().contacts
+    assert float(tasks.get("wipe").default_gains().stiffness[2]) == 0.0
+    assert tasks.get("hold").make_task(force=(1.0, 2.0, 3.0)).force == (1.0, 2.0, 3.0)
+    assert tasks.get("wipe").make_task(normal_force=7.0).normal_force == 7.0
+    e = tasks.get("panda_track")
+    env = e.make_env(backend="mujoco")
+    assert env.robot.name == "panda" and env.randomization == Randomization.robust()
+    state = env.reset(KEY, 2)
+    assert state.model.randomized and np.ptp(np.asarray(state.task["radius"])) > 0
+    w = tasks.get("panda_wipe")
+    assert w.load_robot().scene_info["tool_geom"] == "tool_tip" and w.make_task().speed == 0.1
+    assert w.gains_space().size > 0 and set(w.loss().weights) >= {"force", "tracking"}
