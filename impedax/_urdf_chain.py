@@ -9,6 +9,8 @@ Links before the first moving joint sit on the fixed base and do not count.
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 
 from impedax import urdf
@@ -158,6 +160,13 @@ def build(robot: urdf.Robot, end_link: str, base_link=None) -> dict:
         mass[i], com[i] = m, c
         ic = ibar - m * (c @ c * np.eye(3) - np.outer(c, c))
         inertia[i] = 0.5 * (ic + ic.T)
+    if any_inertial:
+        for i, j in enumerate(moving):
+            if not mass[i:].any() and not inertia[i:].any():
+                warnings.warn(f"URDF {robot.source}: nothing after joint {j.name!r} has an <inertial>: the joints from "
+                              f"there on move no mass, so the mass matrix is singular (nullspace='dynamic' fails)",
+                              RuntimeWarning, stacklevel=3)
+                break
     gravity = _root_rotation(base, parent_joint).T @ np.asarray(GRAVITY)
     return dict(
         rot=snap(np.stack(rots), ones=True).reshape(n + 1, 3, 3),

@@ -292,6 +292,16 @@ def test_chain_without_inertials():
         RealtimeController.from_chain(chain, cfg, cmd)
 
 
+def test_massless_tip_warns():
+    tip = ("<robot name='r'><link name='a'/><link name='b'><inertial><mass value='1'/>" + DEFAULT_INERTIA +
+           "</inertial></link><link name='c'/><joint name='j1' type='revolute'><parent link='a'/><child link='b'/>"
+           "<axis xyz='0 0 1'/></joint><joint name='j2' type='revolute'><parent link='b'/><child link='c'/>"
+           "<axis xyz='0 1 0'/></joint></robot>")
+    with pytest.warns(RuntimeWarning, match="after joint 'j2'.*singular"):
+        chain = from_urdf(tip, "c")
+    assert chain.has_inertials and np.linalg.matrix_rank(np.asarray(chain.mass_matrix(np.zeros(2)))) == 1
+
+
 # ------------------------------------------------------------------------------------------------------------
 # the 1 kHz path: RealtimeController.from_chain with the dynamic nullspace and gravity compensation
 # ------------------------------------------------------------------------------------------------------------

@@ -487,17 +487,20 @@ def test_measure_vmap_and_batch():
     chain = chain_of("panda")
     q = jnp.asarray(sample_q(chain, 6, seed=7))
     dq = jnp.asarray(np.random.default_rng(8).normal(size=(6, 7)))
-    single = [chain.measure(q[i], dq[i]) for i in range(3)]
+    kin = lambda q, dq: chain.measure(q, dq, dynamics=False)  # noqa: E731 (eager: cheap without the dynamics)
+    single = [kin(q[i], dq[i]) for i in range(3)]
     assert isinstance(single[0], Measurement)
-    assert single[0].mass_matrix.shape == (7, 7) and single[0].bias.shape == (7,)  # the URDF has inertials
-    kin = chain.measure(q[0], dq[0], dynamics=False)
-    assert kin.mass_matrix is None and kin.bias is None
+    assert single[0].mass_matrix is None and single[0].bias is None
     assert single[0].jacobian.shape == (6, 7) and single[0].orientation.shape == (4,)
-    vm = jax.jit(jax.vmap(chain.measure))(q, dq)
-    batched = chain.measure(q, dq)
-    nested = chain.measure(q.reshape(2, 3, 7), dq.reshape(2, 3, 7))
+    full = chain.measure(q[:2], dq[:2])  # with the dynamics by default: the URDF has inertials
+    assert full.mass_matrix.shape == (2, 7, 7) and full.bias.shape == (2, 7)
+    np.testing.assert_allclose(full.mass_matrix, chain.mass_matrix(q[:2]), atol=1e-12)
+    np.testing.assert_allclose(full.bias, chain.bias(q[:2], dq[:2]), atol=1e-12)
+    vm = jax.jit(jax.vmap(kin))(q, dq)  # (vmap of the dynamics: tests/test_dynamics.py)
+    batched = kin(q, dq)
+    nested = kin(q.reshape(2, 3, 7), dq.reshape(2, 3, 7))
     assert nested.jacobian.shape == (2, 3, 6, 7)
-    for name in ("q", "dq", "position", "orientation", "jacobian", "mass_matrix", "bias"):
+    for name in ("q", "dq", "position", "orientation", "jacobian"):
         for i in range(3):
             np.testing.assert_allclose(getattr(vm, name)[i], getattr(single[i], name), atol=1e-13)
         np.testing.assert_allclose(getattr(batched, name), getattr(vm, name), atol=1e-13)
@@ -608,7 +611,8 @@ def test_int_and_float32_inputs():
     chain = chain_of("panda")
     assert chain.fk(jnp.zeros(7, jnp.int32))[0].dtype == jnp.float64
     c32 = chain_of("panda", jnp.float32)
-    m = jax.jit(c32.measure)(jnp.zeros(7, jnp.float32), jnp.zeros(7, jnp.float32))
+    z32 = jnp.zeros(7, jnp.float32)
+    m = jax.jit(lambda q, dq: c32.measure(q, dq, dynamics=False))(z32, z32)
     assert all(x.dtype == jnp.float32 for x in (m.q, m.dq, m.position, m.orientation, m.jacobian))
     with pytest.raises(ValueError, match=r"\(\.\.\., 7\)"):
         chain.fk(jnp.zeros(6))
@@ -688,6 +692,12 @@ def test_measure_compiles_to_straight_line_code(dynamics, max_flops):
     cost = compiled.cost_analysis()
     cost = cost[0] if isinstance(cost, (list, tuple)) else cost
     assert 0 < cost["flops"] < max_flops, cost["flops"]
+    m = compiled(q, q + 0.5)
+    assert all(x.dtype == jnp.float32 for x in (m.position, m.jacobian) + ((m.mass_matrix, m.bias) if dynamics else ()))
+    if dynamics:  # float32 dynamics agree with float64 to float32 precision
+        q64, dq64 = np.zeros(7), np.full(7, 0.5)
+        np.testing.assert_allclose(m.mass_matrix, chain_of("panda").mass_matrix(q64), rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(m.bias, chain_of("panda").bias(q64, dq64), rtol=1e-5, atol=1e-5)
 
 
 # ------------------------------------------------------------------------------------------------------------
