@@ -42,13 +42,7 @@ Array = Any
 __all__ = ["SerialChain", "from_urdf"]
 
 
-def _quat_matrix_np(q) -> np.ndarray:
-    w, x, y, z = np.asarray(q, dtype=np.float64) / np.linalg.norm(q)
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ])
+from impedax.orientation import to_matrix_np as _quat_matrix_np  # noqa: E402,F401  (the one rotation module)
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -340,13 +334,7 @@ jax.tree_util.register_dataclass(
 )
 
 
-def _jnp_quat_matrix(q):
-    w, x, y, z = q / jnp.linalg.norm(q)
-    return jnp.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ])
+from impedax.orientation import to_matrix as _jnp_quat_matrix  # noqa: E402,F401  (the one rotation module)
 
 
 # --------------------------------------------------------------------------------------------------------------

@@ -35,26 +35,7 @@ _SLIDE = int(mujoco.mjtJoint.mjJNT_SLIDE)
 # ------------------------------------------------------------------------------------------- quaternions
 
 
-def _quat_mul(a, b):
-    """Hamilton product of (w, x, y, z) quaternions (jnp), broadcasting."""
-    aw, ax, ay, az = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
-    bw, bx, by, bz = b[..., 0], b[..., 1], b[..., 2], b[..., 3]
-    return jnp.stack([
-        aw * bw - ax * bx - ay * by - az * bz,
-        aw * bx + ax * bw + ay * bz - az * by,
-        aw * by - ax * bz + ay * bw + az * bx,
-        aw * bz + ax * by - ay * bx + az * bw,
-    ], axis=-1)
-
-
-def _quat_conj(q):
-    return q * jnp.array([1.0, -1.0, -1.0, -1.0], dtype=q.dtype)
-
-
-def _np_quat_mul(a, b):
-    out = np.empty(4)
-    mujoco.mju_mulQuat(out, np.asarray(a, dtype=float), np.asarray(b, dtype=float))
-    return out
+from impedax.orientation import conjugate as _quat_conj, multiply as _quat_mul, multiply_np as _np_quat_mul  # noqa: E402,F401,E501  (the one rotation module)
 
 
 # ---------------------------------------------------------------------------------------- static indices

@@ -1,11 +1,15 @@
 """Quaternion math, (w, x, y, z) order, with finite derivatives everywhere the controller needs them.
 
-All functions act on the last axis and broadcast over leading axes.
+All functions act on the last axis and broadcast over leading axes. This is the one rotation module of
+impedax: the controller, the measurements (MJX and MuJoCo C), the URDF kinematics and the simulation use
+these functions (the ``*_np`` twins for host-side NumPy float64 code).
 """
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
+import numpy as np
 
 _SMALL = 1e-12
 
@@ -95,18 +99,89 @@ def slerp(q0, q1, t):
     return normalize(s0 * q0 + s1 * q1)
 
 
+def from_rows(r):
+    """Unit quaternion (w, x, y, z), ``w >= 0``, of a rotation matrix given as 3x3 nested rows of arrays
+    (any batch; Python floats fold into constants), e.g. the unrolled forward kinematics' rows.
+
+    Shepperd's method: the branch of the largest of ``4w^2, 4x^2, 4y^2, 4z^2`` (always >= 1), selected with
+    ``jnp.where`` on safe operands, so both the value and the gradient are finite for every rotation
+    (identity, 180 degree turns, ...).
+    """
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = r
+    t0 = 1.0 + r00 + r11 + r22
+    t1 = 1.0 + r00 - r11 - r22
+    t2 = 1.0 - r00 + r11 - r22
+    t3 = 1.0 - r00 - r11 + r22
+    b0 = (t0, r21 - r12, r02 - r20, r10 - r01)
+    b1 = (r21 - r12, t1, r01 + r10, r02 + r20)
+    b2 = (r02 - r20, r01 + r10, t2, r12 + r21)
+    b3 = (r10 - r01, r02 + r20, r12 + r21, t3)
+    c0 = (t0 >= t1) & (t0 >= t2) & (t0 >= t3)
+    c1 = (t1 >= t2) & (t1 >= t3)
+    c2 = t2 >= t3
+
+    def sel(x0, x1, x2, x3):
+        return jnp.where(c0, x0, jnp.where(c1, x1, jnp.where(c2, x2, x3)))
+
+    t = sel(t0, t1, t2, t3)  # >= 1 wherever it is selected: rsqrt is safe
+    v = [sel(*xs) for xs in zip(b0, b1, b2, b3)]
+    scale = 0.5 * jax.lax.rsqrt(t)
+    scale = jnp.where(v[0] < 0.0, -scale, scale)  # w >= 0
+    return jnp.stack([x * scale for x in v], axis=-1)
+
+
 def from_matrix(r):
-    """Quaternion (w, x, y, z), w >= 0, of a rotation matrix (..., 3, 3); branch-safe for gradients."""
+    """Quaternion (w, x, y, z), w >= 0, of rotation matrices (..., 3, 3); branch-safe for gradients."""
+    r = jnp.asarray(r)
+    return from_rows([[r[..., i, j] for j in range(3)] for i in range(3)])
+
+
+# ------------------------------------------------------------------ NumPy float64 twins (host-side code)
+
+
+def multiply_np(a, b):
+    """Hamilton product ``a * b`` of (w, x, y, z) quaternions, NumPy float64 (MuJoCo's ``mju_mulQuat``)."""
+    aw, ax, ay, az = np.moveaxis(np.asarray(a, np.float64), -1, 0)
+    bw, bx, by, bz = np.moveaxis(np.asarray(b, np.float64), -1, 0)
+    return np.stack([
+        aw * bw - ax * bx - ay * by - az * bz,
+        aw * bx + ax * bw + ay * bz - az * by,
+        aw * by - ax * bz + ay * bw + az * bx,
+        aw * bz + ax * by - ay * bx + az * bw,
+    ], axis=-1)
+
+
+def conjugate_np(q):
+    return np.asarray(q, np.float64) * np.array([1.0, -1.0, -1.0, -1.0])
+
+
+def to_matrix_np(q):
+    """Rotation matrix (..., 3, 3) of quaternions of any non-zero scale, NumPy float64 (zero: ValueError)."""
+    q = np.asarray(q, np.float64)
+    norm = np.linalg.norm(q, axis=-1, keepdims=True)
+    if np.any(norm == 0) or not np.all(np.isfinite(norm)):
+        raise ValueError("to_matrix_np: zero or non-finite quaternion")
+    w, x, y, z = np.moveaxis(q / norm, -1, 0)
+    return np.stack([
+        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+        np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
+        np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
+    ], -2)
+
+
+def from_matrix_np(r):
+    """Quaternion (w, x, y, z), ``w >= 0``, of rotation matrices (..., 3, 3), NumPy float64 (Shepperd, as
+    :func:`from_rows`)."""
+    r = np.asarray(r, np.float64)
     m00, m11, m22 = r[..., 0, 0], r[..., 1, 1], r[..., 2, 2]
-    tr = m00 + m11 + m22
-    cands = jnp.stack([
-        jnp.stack([1 + tr, r[..., 2, 1] - r[..., 1, 2], r[..., 0, 2] - r[..., 2, 0], r[..., 1, 0] - r[..., 0, 1]], -1),
-        jnp.stack([r[..., 2, 1] - r[..., 1, 2], 1 + m00 - m11 - m22, r[..., 0, 1] + r[..., 1, 0], r[..., 0, 2] + r[..., 2, 0]], -1),
-        jnp.stack([r[..., 0, 2] - r[..., 2, 0], r[..., 0, 1] + r[..., 1, 0], 1 - m00 + m11 - m22, r[..., 1, 2] + r[..., 2, 1]], -1),
-        jnp.stack([r[..., 1, 0] - r[..., 0, 1], r[..., 0, 2] + r[..., 2, 0], r[..., 1, 2] + r[..., 2, 1], 1 - m00 - m11 + m22], -1),
-    ], -2)  # (..., 4, 4): row k is 4 q_k q
-    diag = jnp.stack([1 + tr, 1 + m00 - m11 - m22, 1 - m00 + m11 - m22, 1 - m00 - m11 + m22], -1)
-    k = jnp.argmax(diag, axis=-1)
-    row = jnp.take_along_axis(cands, k[..., None, None], axis=-2)[..., 0, :]
-    q = normalize(row)
-    return jnp.where(q[..., :1] < 0, -q, q)
+    t = np.stack([1 + m00 + m11 + m22, 1 + m00 - m11 - m22, 1 - m00 + m11 - m22, 1 - m00 - m11 + m22], -1)
+    cands = np.stack([
+        np.stack([t[..., 0], r[..., 2, 1] - r[..., 1, 2], r[..., 0, 2] - r[..., 2, 0], r[..., 1, 0] - r[..., 0, 1]], -1),
+        np.stack([r[..., 2, 1] - r[..., 1, 2], t[..., 1], r[..., 0, 1] + r[..., 1, 0], r[..., 0, 2] + r[..., 2, 0]], -1),
+        np.stack([r[..., 0, 2] - r[..., 2, 0], r[..., 0, 1] + r[..., 1, 0], t[..., 2], r[..., 1, 2] + r[..., 2, 1]], -1),
+        np.stack([r[..., 1, 0] - r[..., 0, 1], r[..., 0, 2] + r[..., 2, 0], r[..., 1, 2] + r[..., 2, 1], t[..., 3]], -1),
+    ], -2)  # row k = 4 q_k q
+    k = np.argmax(t, axis=-1)
+    row = np.take_along_axis(cands, k[..., None, None], axis=-2)[..., 0, :]
+    q = row * (0.5 / np.sqrt(np.take_along_axis(t, k[..., None], axis=-1)))
+    return np.where(q[..., :1] < 0, -q, q)
