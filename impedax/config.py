@@ -4,7 +4,10 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import numbers
 from typing import Optional, Tuple, Union
+
+from impedax.validation import InputTypeError
 
 Limit = Optional[Union[float, Tuple[float, ...]]]
 
@@ -12,15 +15,29 @@ NULLSPACE_MODES = ("damped", "exact", "dynamic")
 FRAMES = ("root", "end_effector")
 
 
+def _real(name: str, v) -> float:
+    """``float(v)`` for a real number (numpy scalars included); strings, bools, complex are type errors."""
+    if isinstance(v, (bool, str, bytes)) or not isinstance(v, numbers.Real):
+        if not (hasattr(v, "dtype") and getattr(v, "ndim", 1) == 0 and v.dtype.kind in "iuf"):
+            raise InputTypeError(f"ControllerConfig.{name}: expected a real number, got {type(v).__name__} {v!r}")
+    return float(v)
+
+
 def _as_limit(name: str, value, size: int) -> Limit:
     """Normalise a saturation limit to ``None`` or a tuple of ``size`` floats."""
     if value is None:
         return None
-    vals = tuple(float(v) for v in (value if hasattr(value, "__len__") else [value] * size))
+    if isinstance(value, (str, bytes)):
+        raise InputTypeError(f"ControllerConfig.{name}: expected a number or {size} numbers, got {value!r}")
+    vals = tuple(_real(name, v) for v in (value if hasattr(value, "__len__") else [value] * size))
     if len(vals) != size:
         raise ValueError(f"ControllerConfig.{name}: expected a scalar or {size} values, got {len(vals)}")
     if any(math.isnan(v) for v in vals):
         raise ValueError(f"ControllerConfig.{name}: NaN in limit")
+    if name.endswith("_min") and any(v == math.inf for v in vals):
+        raise ValueError(f"ControllerConfig.{name}: a lower limit of +inf clamps everything to inf")
+    if (name.endswith("_max") or name == "torque_limit") and any(v == -math.inf for v in vals):
+        raise ValueError(f"ControllerConfig.{name}: an upper limit of -inf clamps everything to -inf")
     return vals
 
 
@@ -79,17 +96,23 @@ class ControllerConfig:
 
     def __post_init__(self):
         set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731  (frozen: normalise once here)
-        if not isinstance(self.n_joints, int) or isinstance(self.n_joints, bool) or self.n_joints < 1:
-            raise ValueError(f"ControllerConfig.n_joints must be a positive int, got {self.n_joints!r}")
+        nj = self.n_joints
+        if isinstance(nj, bool) or not isinstance(nj, numbers.Integral):
+            raise InputTypeError(f"ControllerConfig.n_joints must be a positive int, got {nj!r}")
+        if nj < 1:
+            raise ValueError(f"ControllerConfig.n_joints must be a positive int, got {nj!r}")
+        set_("n_joints", int(nj))  # numpy integers accepted, stored as int (hash/eq as the int)
         for name in ("update_frequency", "delta_tau_max", "pinv_damping", "rcond"):
-            v = float(getattr(self, name))
+            v = _real(name, getattr(self, name))
             set_(name, v)
-            if math.isnan(v) or v < 0 or (name == "update_frequency" and (v == 0 or math.isinf(v))):
-                raise ValueError(f"ControllerConfig.{name} must be positive, got {v}")
+            if math.isnan(v) or v < 0 or (name != "delta_tau_max" and math.isinf(v)) or (
+                    name == "update_frequency" and v == 0):
+                raise ValueError(f"ControllerConfig.{name} must be positive and finite, got {v}" if
+                                 name != "delta_tau_max" else f"ControllerConfig.{name} must be positive, got {v}")
         if self.delta_tau_max == 0:
             raise ValueError("ControllerConfig.delta_tau_max must be > 0 (use inf to disable the rate limiter)")
         for name in ("filter_nullspace", "filter_stiffness", "filter_pose", "filter_wrench"):
-            v = float(getattr(self, name))
+            v = _real(name, getattr(self, name))
             set_(name, v)
             if not 0.0 < v <= 1.0:
                 raise ValueError(f"ControllerConfig.{name} must be in (0, 1], got {v}")
@@ -117,7 +140,11 @@ class ControllerConfig:
         if tl is not None and min(tl) <= 0:
             raise ValueError("ControllerConfig.torque_limit must be > 0")
         set_("torque_limit", tl)
-        set_("compensate_bias", bool(self.compensate_bias))
+        cb = self.compensate_bias
+        if not isinstance(cb, bool) and not (hasattr(cb, "dtype") and getattr(cb, "ndim", 1) == 0
+                                             and cb.dtype.kind == "b"):
+            raise InputTypeError(f"ControllerConfig.compensate_bias must be True or False, got {cb!r}")
+        set_("compensate_bias", bool(cb))
 
     def replace(self, **changes) -> "ControllerConfig":
         return dataclasses.replace(self, **changes)

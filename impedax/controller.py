@@ -139,16 +139,13 @@ def _in_frame(rot, diag, vec):
 
 def _step_single(config: ControllerConfig, state: ControllerState, m: Measurement, command: Command,
                  filters: Optional[FilterParams]):
-    # fault flags per input group, and finite stand-ins for faulty inputs before any arithmetic on them
+    # fault flags per input group, and finite stand-ins for invalid entries before any arithmetic on them
     # (the "double where": no NaN reaches the derivatives of the branch not taken; see impedax.faults)
-    f_cmd = faults.command_fault(command, filters)
-    f_state = faults.state_fault(state)
-    f_meas = faults.measurement_fault(config, m)
-    command = faults.select(f_cmd, faults.fallback_command(command), command)
-    if filters is not None:
-        filters = faults.select(f_cmd, faults.fallback_filters(filters), filters)
-    state = faults.select(f_state, _initial_state(config, command), state)
-    m = faults.select(f_meas, faults.fallback_measurement(m, state), m)
+    f_cmd, command = faults.sanitize(command)
+    f_filt, filters = faults.sanitize_filters(filters)
+    f_cmd = f_cmd | f_filt
+    f_meas, m = faults.sanitize_measurement(config, m)
+    f_state, state = faults.sanitize(state, fallback=_initial_state(config, command))
     # the filters move only when both the command and the measurement are valid
     filtered = saturate_gains(config, filter_targets(config, state, command, filters))
     state = faults.select(f_cmd | f_meas, state, filtered)

@@ -10,22 +10,28 @@ torque is NaN too. The rule of impedax, per input group (one flag each, in :clas
   or a zero quaternion): the control law cannot be evaluated, and holding the last torque would keep
   pushing an arm whose state is unknown, so the torque is **ramped to zero at the rate limit**
   (``tau <- tau_prev + clip(0 - tau_prev, +-delta_tau_max)``: no torque step, the limiter's own rule), the
-  bias compensation is still added when the bias itself is finite (the arm does not drop), and the
-  filtered targets do not move (the controller resumes where it stopped).
+  bias compensation is still added where the bias is finite (a non-finite bias entry counts as 0: the arm
+  is not dropped because one sensor failed), and the filtered targets do not move (the controller resumes
+  where it stopped).
 - command fault (a non-finite field, a negative gain, a zero quaternion, or non-finite / out-of-range traced
   filter parameters): the last valid targets are kept (the filters do not move) and control goes on.
-- state fault (a state passed in with a non-finite value; ``step`` itself never stores one): the state is
-  restarted as :func:`impedax.init` would from the command (zero rate-limiter memory) and the step goes on.
+- state fault (a state passed in with a non-finite value or a negative gain; ``step`` itself never stores
+  one): each such entry restarts at the value :func:`impedax.init` gives it from the command (the rate
+  limiter's memory at 0) and the step goes on.
 - numeric fault (valid inputs but a non-finite torque, e.g. an overflow): treated like a measurement fault.
 
 The controller recovers at the first step whose inputs are valid again. ``StepInfo.fault`` is the any-flag
 (``StepInfo.ok`` its negation): the torque was not the control law's, and the caller decides when to stop
 the robot (e.g. after a few consecutive faults).
 
-Gradients: every substitution is a ``jnp.where`` on *inputs* that are already safe (the "double where":
-the faulty input is replaced by a finite stand-in before any arithmetic, so no NaN or inf reaches the
-derivative of the branch that is not taken); on the nominal path the derivatives are exactly those of the
-law. Only inside a numeric fault can a derivative be non-finite.
+Gradients: the "double where". Every invalid input entry is first replaced elementwise by a finite
+stand-in (:func:`sanitize`), before any arithmetic, and only then does the law run and the flags select
+its result; so no NaN or inf reaches the derivative of the branch that is not taken (a faulty step
+contributes zero gradient instead of NaN), and on the nominal path the derivatives are exactly the law's.
+Only inside a numeric fault can a derivative be non-finite.
+
+Cost: the sanitisation is elementwise and fuses into the law; each group's flag is one reduction over the
+group's concatenated entries (measured on the 2-core CPU: see ``docs/GUIDE.md``, "Bad input and faults").
 """
 
 from __future__ import annotations
@@ -46,19 +52,33 @@ def quaternion_ok(q):
     return _finite(q) & (jnp.sum(q * q, axis=-1) > QUAT_MIN_NORM2)
 
 
-def _fields_ok(obj, names=None):
-    """All listed (present) fields finite, gains non-negative, quaternions non-zero."""
-    ok = jnp.asarray(True)
+def _any(parts):
+    """One reduction over all the parts (one fused loop instead of one per field: measured cheaper)."""
+    return jnp.any(jnp.concatenate([jnp.ravel(p) for p in parts]))
+
+
+def sanitize(obj, names=None, fallback=None):
+    """``(bad, safe)``: the group's fault flag and a copy whose invalid entries are finite stand-ins.
+
+    Elementwise, before any arithmetic (the first "where" of the double-where trick): a non-finite entry,
+    or a negative gain, becomes ``fallback``'s entry (default 0). ``bad`` is one reduction over the group:
+    any such entry, or a quaternion of norm^2 <= 1e-12. Only fields in ``names`` (default: all) are flagged;
+    the others pass unchanged. Absent (``None``) fields stay absent.
+    """
+    parts, safe = [], {}
     for f in schema.fields(type(obj)):
         x = getattr(obj, f.name)
         if x is None or (names is not None and f.name not in names):
             continue
-        ok = ok & _finite(x)
+        ok = jnp.isfinite(x)
         if f.non_negative:
-            ok = ok & jnp.all(x >= 0)
+            ok = ok & (x >= 0)
+        fb = 0.0 if fallback is None else jnp.asarray(getattr(fallback, f.name), x.dtype)
+        safe[f.name] = jnp.where(ok, x, fb)
+        parts.append(~ok)
         if f.quaternion:
-            ok = ok & quaternion_ok(x)
-    return ok
+            parts.append(jnp.sum(safe[f.name] ** 2, axis=-1, keepdims=True) <= QUAT_MIN_NORM2)
+    return _any(parts), obj.replace(**safe)
 
 
 def measurement_names(config) -> tuple:
@@ -71,56 +91,25 @@ def measurement_names(config) -> tuple:
     return names
 
 
-def measurement_fault(config, m):
-    return ~_fields_ok(m, measurement_names(config))
+def sanitize_measurement(config, m):
+    """``(bad, safe)`` for a measurement; a non-finite mass-matrix entry becomes the identity's."""
+    fb = None
+    if config.nullspace == "dynamic" and m.mass_matrix is not None:
+        fb = jax.tree_util.tree_map(lambda x: 0.0, m).replace(
+            mass_matrix=jnp.eye(m.mass_matrix.shape[-1], dtype=m.mass_matrix.dtype))
+    return sanitize(m, measurement_names(config), fb)
 
 
-def command_fault(command, filters=None):
-    bad = ~_fields_ok(command)
-    if filters is not None:
-        for p in (filters.nullspace, filters.stiffness, filters.pose, filters.wrench):
-            p = jnp.asarray(p)
-            bad = bad | ~(jnp.all(p > 0) & jnp.all(p <= 1))  # NaN fails both comparisons
-    return bad
-
-
-def state_fault(state):
-    """Any non-finite value in the state (gains are not re-checked: saturation made them what they are)."""
-    ok = jnp.asarray(True)
-    for x in jax.tree_util.tree_leaves(state):
-        ok = ok & _finite(x)
-    return ~ok
+def sanitize_filters(filters):
+    """``(bad, safe)`` for traced filter parameters: outside (0, 1] or NaN is a fault (stand-in: 1)."""
+    if filters is None:
+        return jnp.asarray(False), None
+    vals = [jnp.asarray(p) for p in (filters.nullspace, filters.stiffness, filters.pose, filters.wrench)]
+    oks = [(p > 0) & (p <= 1) for p in vals]  # NaN fails both
+    bad = _any([~o for o in oks])
+    return bad, type(filters)(*(jnp.where(o, p, 1.0) for o, p in zip(oks, vals)))
 
 
 def select(flag, fallback, value):
-    """Leafwise ``where(flag, fallback, value)``, the fallback cast to each value's dtype (``None`` stays)."""
-    return jax.tree_util.tree_map(lambda fb, x: jnp.where(flag, jnp.asarray(fb, x.dtype), x), fallback, value)
-
-
-def _identity_quaternion(q):
-    return jnp.zeros_like(q).at[..., 0].set(1.0)
-
-
-def fallback_command(command):
-    """A finite stand-in for a faulty command (zero gains and targets, identity orientation)."""
-    zero = jax.tree_util.tree_map(jnp.zeros_like, command)
-    return zero.replace(orientation=_identity_quaternion(command.orientation))
-
-
-def fallback_filters(filters):
-    return None if filters is None else jax.tree_util.tree_map(lambda p: jnp.ones_like(jnp.asarray(p)), filters)
-
-
-def fallback_measurement(m, state):
-    """A finite stand-in for a faulty measurement: at the reference pose, at rest, zero Jacobian, ``M = I``.
-
-    The bias keeps its measured value where it is finite (zero elsewhere): gravity compensation goes on.
-    """
-    zero = jax.tree_util.tree_map(jnp.zeros_like, m)
-    out = zero.replace(position=jnp.asarray(state.position, m.position.dtype),
-                       orientation=jnp.asarray(state.orientation, m.orientation.dtype))
-    if m.mass_matrix is not None:
-        out = out.replace(mass_matrix=jnp.eye(m.mass_matrix.shape[-1], dtype=m.mass_matrix.dtype))
-    if m.bias is not None:
-        out = out.replace(bias=jnp.where(_finite(m.bias), m.bias, 0.0))
-    return out
+    """Leafwise ``where(flag, fallback, value)`` (``None`` leaves stay ``None``)."""
+    return jax.tree_util.tree_map(lambda fb, x: jnp.where(flag, fb, x), fallback, value)

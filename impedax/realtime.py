@@ -6,7 +6,7 @@ one to the device. :class:`RealtimeController` runs the *same* control law (it c
 inside), but as one ahead-of-time compiled XLA executable over three flat vectors:
 
 - the controller state (carried on the device between calls, packed behind the last torque in one
-  "carry" vector ``[tau_out (n), state]``, so each call has one output: ~2 us less than two),
+  "carry" vector ``[tau_out (n), state, fault flags (5)]``, so each call has one output: ~2 us less than two),
 - the measurement (one preallocated host ``numpy`` buffer, filled in place per call),
 - the command (on the device; replaced only when :meth:`RealtimeController.set_command` is called).
 
@@ -23,6 +23,13 @@ Packed layouts (``n`` joints; each field raveled in C order, in this order):
 - command (``27 + n`` [+ 6 explicit damping] [+ 1 explicit nullspace damping]): position 3,
   orientation 4, stiffness 6, nullspace_stiffness 1, damping_factors 6, nullspace_damping_factor 1,
   nullspace_q n, wrench 6, (damping), (nullspace_damping).
+
+The layouts are derived from :mod:`impedax.schema` (the field order of each class). Bad input: the
+per-field ``step`` arguments are shape-checked on every call (a wrong shape is a ``ValueError`` naming the
+field, never a silent numpy broadcast); values are handled inside the executable as :func:`impedax.step`
+does (finite torque, no NaN kept in the state, recovery at the next valid sample); the last step's fault
+flags are :attr:`RealtimeController.faults` / :attr:`RealtimeController.ok` (always available, no
+``return_info`` needed).
 
 Everything is in the conventions of :mod:`impedax.types` (root frame, m, rad, quaternions w x y z).
 """
@@ -167,6 +174,8 @@ class RealtimeController:
         else:
             self.measurement_layout = measurement_layout(config)
         self._info_layout = info_layout(n)
+        self._fault_names = tuple(f.name for f in schema.fields(StepInfo) if f.boolean)  # "fault" last
+        self._mshape = (self.measurement_layout.size,)
         self._slices = self.measurement_layout.offsets()
         self._mbuf = np.zeros(self.measurement_layout.size, self.dtype)
         # writable views of the buffer, one per field, in the fields' shapes (filled in place by step)
@@ -196,8 +205,10 @@ class RealtimeController:
             self._info_layout
         chain, n, with_info = self.chain, config.n_joints, self.return_info
 
+        flags = self._fault_names
+
         def fn(carry, meas_vec, cmd_vec):
-            state = sl.unpack(carry[n:])
+            state = sl.unpack(carry[n:n + sl.size])
             cmd = cl.unpack(cmd_vec)
             if chain is not None:
                 meas = chain.measure(meas_vec[:n], meas_vec[n:])
@@ -207,12 +218,13 @@ class RealtimeController:
             else:
                 meas = ml.unpack(meas_vec)
             tau, new_state, info = ix.step(config, state, meas, cmd)
-            out = jnp.concatenate([tau, sl.pack_traced(new_state)])
+            fl = jnp.stack([getattr(info, k) for k in flags]).astype(tau.dtype)
+            out = jnp.concatenate([tau, sl.pack_traced(new_state), fl])
             return (out, il.pack_traced(info)) if with_info else out
 
         sharding = jax.sharding.SingleDeviceSharding(self.device)
         spec = lambda k: jax.ShapeDtypeStruct((k,), self.dtype, sharding=sharding)  # noqa: E731
-        args = (spec(n + sl.size), spec(ml.size), spec(cl.size))
+        args = (spec(n + sl.size + len(flags)), spec(ml.size), spec(cl.size))
         # no donation: the returned torque is a view of the carry, which must stay valid (and donation
         # measured no faster on the CPU)
         return jax.jit(fn).lower(*args).compile()
@@ -240,12 +252,14 @@ class RealtimeController:
 
     def set_state(self, state: ControllerState) -> None:
         n = self.config.n_joints
-        vec = np.concatenate([np.zeros(n, self.dtype), self.state_layout.pack(state, self.dtype)])
+        vec = np.concatenate([np.zeros(n, self.dtype), self.state_layout.pack(state, self.dtype),
+                              np.zeros(len(self._fault_names), self.dtype)])
         self._carry = jax.device_put(vec, self.device)
 
     @property
     def state_vector(self) -> np.ndarray:
-        return np.array(self._carry)[self.config.n_joints:]
+        n = self.config.n_joints
+        return np.array(self._carry)[n:n + self.state_layout.size]
 
     @property
     def state(self) -> ControllerState:
@@ -255,6 +269,18 @@ class RealtimeController:
     @property
     def command(self) -> Command:
         return self.command_layout.unpack(np.array(self._cmd))
+
+    @property
+    def faults(self) -> dict:
+        """The last step's fault flags ``{name: bool}`` (the boolean fields of :class:`impedax.StepInfo`)."""
+        k = len(self._fault_names)
+        vals = np.asarray(self._carry)[-k:]
+        return {name: bool(v) for name, v in zip(self._fault_names, vals)}
+
+    @property
+    def ok(self) -> bool:
+        """``False`` if the last step had a fault (its torque was not the control law's; see :mod:`impedax.faults`)."""
+        return not np.asarray(self._carry)[-1]
 
     @property
     def info(self) -> Optional[StepInfo]:
@@ -269,6 +295,8 @@ class RealtimeController:
         The torque is a read-only ``numpy`` view of the device result (no copy); it stays valid after later
         steps (each step makes a new buffer).
         """
+        if getattr(measurement_vector, "shape", None) != self._mshape:
+            _check_shape("measurement vector", measurement_vector, self._mshape)
         out = self._compiled(self._carry, measurement_vector, self._cmd)
         if self.return_info:
             out, self._info = out
@@ -279,20 +307,19 @@ class RealtimeController:
         """One control step from the measured robot state (see :class:`impedax.Measurement`): tau (n,) [Nm].
 
         ``mass_matrix`` is needed with ``nullspace="dynamic"`` and ``bias`` with ``compensate_bias``; both
-        are ignored otherwise. Shapes are not re-checked per call (numpy raises on a mismatch).
+        are ignored otherwise. Every argument's shape is checked (``ValueError`` naming the field: a (1,) ``q``
+        is not broadcast); values are not (NaN/inf, zero quaternions are faults: see :attr:`faults`).
         """
         v = self._views
         if v is None:
             raise ValueError("this controller measures through its chain: call step_joints(q, dq)")
-        v[0][...] = q
-        v[1][...] = dq
-        v[2][...] = position
-        v[3][...] = orientation
-        v[4][...] = jacobian
-        if v[5] is not None:
-            v[5][...] = mass_matrix
-        if v[6] is not None:
-            v[6][...] = bias
+        for x, view, name in ((q, v[0], "q"), (dq, v[1], "dq"), (position, v[2], "position"),
+                              (orientation, v[3], "orientation"), (jacobian, v[4], "jacobian"),
+                              (mass_matrix, v[5], "mass_matrix"), (bias, v[6], "bias")):
+            if view is not None:
+                if getattr(x, "shape", None) != view.shape:
+                    _check_shape(f"Measurement.{name}", x, view.shape)
+                view[...] = x
         return self.step_vector(self._mbuf)
 
     def step_joints(self, q, dq) -> np.ndarray:
@@ -300,6 +327,9 @@ class RealtimeController:
         if self.chain is None:
             raise ValueError("step_joints needs a controller built with a kinematic chain (from_chain)")
         n = self.config.n_joints
+        for x, name in ((q, "q"), (dq, "dq")):
+            if getattr(x, "shape", None) != (n,):
+                _check_shape(f"Measurement.{name}", x, (n,))
         b = self._mbuf
         b[:n] = q
         b[n:] = dq
@@ -308,6 +338,15 @@ class RealtimeController:
     def measurement_vector(self, measurement: Measurement) -> np.ndarray:
         """Pack a :class:`impedax.Measurement` into this controller's layout (a new host vector)."""
         return self.measurement_layout.pack(measurement, self.dtype)
+
+
+def _check_shape(what: str, x, shape) -> None:
+    """Raise ``ValueError`` unless ``x`` has ``shape`` (lists are measured as numpy would convert them)."""
+    if x is None:
+        raise ValueError(f"{what} is required by this controller's layout (shape {shape})")
+    got = np.shape(x)
+    if got != tuple(shape):
+        raise ValueError(f"{what}: expected shape {tuple(shape)}, got {got}")
 
 
 def configure_cpu_for_latency(enable: bool = True) -> bool:
