@@ -164,8 +164,13 @@ def pk_chain():
     mp.undo()
 
 
-@pytest.mark.parametrize("traced", [False, True], ids=["closed_over", "chain_as_jit_argument"])
-@pytest.mark.parametrize("case", IDS)
+# the traced path is structure-generic (one matmul per joint): three structures cover it (R-only, P/R with fixed
+# joints, a branch from a mid link), each compile costing ~1 s of CI
+TRACED_IDS = ["ur5", "prismatic_fixed_tool", "branched_right_tip_from_link2"]
+
+
+@pytest.mark.parametrize("case,traced", [(c, False) for c in IDS] + [(c, True) for c in TRACED_IDS],
+                         ids=[f"{c}-closed_over" for c in IDS] + [f"{c}-chain_as_jit_argument" for c in TRACED_IDS])
 def test_matches_pytorch_kinematics_float64(pk_chain, case, traced):
     chain = chain_of(case)
     q = sample_q(chain, N, seed=1)
