@@ -211,6 +211,9 @@ def parse(src) -> Robot:
         root = ET.fromstring(data)
     except ET.ParseError as e:
         raise URDFError(f"cannot parse URDF {source}: invalid XML: {e}") from e
+    for el in root.iter():  # a default namespace (<robot xmlns="...">) does not change what the tags mean
+        if isinstance(el.tag, str) and el.tag.startswith("{"):
+            el.tag = el.tag.split("}", 1)[1]
     if root.tag != "robot":
         raise URDFError(f"cannot parse URDF {source}: the root element is <{root.tag}>, not <robot>")
     r = _Reader(source)

@@ -271,6 +271,8 @@ def test_malformed_limit_mass_and_structure():
     junk = junk.replace("<inertial>", "<visual><origin xyz='bad'/><geometry><box size='?'/></geometry></visual>"
                                       "<inertial>")
     assert from_urdf(junk, "b").has_inertials
+    assert from_urdf(_arm().replace("<robot name='r'>", "<robot name='r' xmlns='http://example.org/urdf'>"),
+                     "b").has_inertials
 
 
 def test_chain_without_inertials():
