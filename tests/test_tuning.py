@@ -1,12 +1,13 @@
 """Gain tuning: parameter transforms, gradients of MJX rollouts vs finite differences (free space and in
 contact), the optax loop, and tuned gains on disk.
 
-MJX on a 2-core CPU compiles a differentiable rollout in ~1 min: the MJX tests share two compiled
-objectives (module fixtures), 1-2 envs and 20-25 control steps.
+MJX on a 2-core CPU compiles a differentiable rollout in ~1 min: the MJX tests share one compiled objective
+(a module fixture: 1 env, 20 control steps, a free-space and an in-contact state of the same shapes).
 """
 
 import json
 import math
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -117,6 +118,79 @@ def test_save_load_roundtrip_into_command_and_config(tmp_path):
         tuning.load_gains(tmp_path / "bad.json")
 
 
+# ------------------------------------------------------------------------------------------ high-dimensional policies
+
+
+def test_gain_schedule_blend_bounds_smoothness_and_files(tmp_path):
+    from impedax.sim.policies import GainSchedule, schedule_policy
+
+    g = Gains.default()
+    sch = GainSchedule.constant(g, 16, 0.3)
+    space = tuning.schedule_space(tuning.gains_space(g), 16, 0.3)
+    assert space.size == 16 * 14 >= 100
+    lo, hi = space.bounds()
+    assert lo.shape == (224,) and lo[0] == 10.0 and hi[3] == 500.0 and hi[14 + 3] == 500.0  # per knot
+    moved = space.constrain(jax.tree_util.tree_map(lambda x: x + 0.5, space.init()))
+    assert moved.knots.stiffness.shape == (16, 6) and float(moved.duration) == 0.3
+    assert np.all(np.asarray(moved.knots.stiffness)[:, 3:] <= 500.0) and np.all(np.asarray(moved.knots.stiffness)[:, :3] > 500.0)
+    ts = np.linspace(-0.05, 0.35, 97)
+    at = jax.vmap(sch.at)(jnp.asarray(ts))
+    np.testing.assert_allclose(at.stiffness, np.broadcast_to(g.stiffness, (97, 6)), rtol=1e-12)  # partition of 1
+    # random knots: every blend inside the knots' range, C1 in time (no jumps in the slope)
+    k = jnp.asarray(np.random.default_rng(0).uniform(100.0, 1000.0, (16, 6)))
+    sch2 = sch.replace(knots=sch.knots.replace(stiffness=k))
+    v = np.asarray(jax.vmap(sch2.at)(jnp.asarray(ts)).stiffness)
+    assert v.min() >= float(k.min()) - 1e-9 and v.max() <= float(k.max()) + 1e-9
+    knot_t = np.arange(1, 15) * 0.3 / 15  # interior knots
+    slope = jax.vmap(jax.jacfwd(lambda t: sch2.at(t).stiffness))
+    left, right = np.asarray(slope(jnp.asarray(knot_t - 1e-9))), np.asarray(slope(jnp.asarray(knot_t + 1e-9)))
+    assert np.max(np.abs(left - right)) < 1e-4 * np.max(np.abs(left))  # C1: no slope jump at the knots
+    # a held schedule runs the same closed loop as the fixed gains (C engine)
+    env = Env(load_robot("panda"), task=Reach(), backend="mujoco")
+    run = lambda pol, p: rollout(env, env.reset(jax.random.PRNGKey(0), 2), pol, p, 30,  # noqa: E731
+                                 record=("tau",), metrics=False)[1]["tau"]
+    np.testing.assert_allclose(run(schedule_policy, sch), run(impedance_policy, g), rtol=1e-9, atol=1e-9)
+    # the one gains file format names the policy; load_policy gives it back with the parameters
+    pol, back, _ = tuning.load_policy(tuning.save_gains(tmp_path / "s.json", sch2))
+    assert pol is schedule_policy and isinstance(back, GainSchedule)
+    np.testing.assert_array_equal(back.knots.stiffness, k)
+
+
+def test_mlp_policy_has_over_1000_parameters_and_roundtrips(tmp_path):
+    from impedax.sim import init_mlp, mlp_variable_impedance
+
+    w = init_mlp(jax.random.PRNGKey(0))
+    assert tuning.Space(w, tuning.Free()).size >= 1000
+    path = tuning.save_gains(tmp_path / "mlp.json", w, policy="mlp")
+    pol, back, _ = tuning.load_policy(path)
+    assert pol is mlp_variable_impedance
+    for a, b in zip(jax.tree_util.tree_leaves(back), jax.tree_util.tree_leaves(w)):
+        np.testing.assert_array_equal(a, b)
+    with pytest.raises(ValueError, match="does not name its policy"):
+        tuning.load_policy(tuning.save_gains(tmp_path / "w.json", w))
+    with pytest.raises(ValueError, match="unknown policy"):
+        tuning.save_gains(tmp_path / "x.json", w, policy="nope")
+
+
+def test_cli_demo_and_evaluate_run_schedule_and_mlp_gains_files(tmp_path):
+    """``impedax demo/evaluate --gains FILE`` run the policy the file names (C engine, tiny sizes)."""
+    from impedax.cli import main
+    from impedax.sim import init_mlp
+    from impedax.sim.policies import GainSchedule
+
+    sch = GainSchedule.constant(Gains.default(translational=300.0), 4, 0.02)
+    sch = sch.replace(knots=sch.knots.replace(stiffness=sch.knots.stiffness.at[-1, :3].set(900.0)))
+    fs = tuning.save_gains(tmp_path / "sched.json", sch)
+    fm = tuning.save_gains(tmp_path / "mlp.json", init_mlp(jax.random.PRNGKey(0)), policy="mlp")
+    common = ["--backend", "mujoco", "--envs", "2", "--steps", "20", "--task", "reach", "--no-progress"]
+    assert main(["evaluate", "--gains", str(fs), "--out", str(tmp_path / "e")] + common) == 0
+    runs = json.loads((tmp_path / "e" / "metrics.json").read_text())["runs"]
+    assert runs["gains"]["gains"] == dict(policy_params="GainSchedule", n_params=4 * 14 + 1)  # + the duration
+    assert main(["demo", "--gains", str(fm), "--out", str(tmp_path / "d")] + common) == 0
+    assert json.loads((tmp_path / "d" / "metrics.json").read_text())["gains"]["n_params"] >= 1000
+    assert main(["demo", "--gains", str(fm), "--stiffness", "100", "10", "--out", str(tmp_path / "x")] + common) == 2
+
+
 # ------------------------------------------------------------------------------------------ loop logic
 
 
@@ -148,26 +222,120 @@ def test_tune_loop_budget_early_stop_and_files(tmp_path):
     assert res.stopped == "early_stop" and len(res.history) < 10  # sgd(1.0) oscillates: no improvement
 
 
+# ------------------------------------------------------------------------------------------ driver and methods
+
+
+class _Batch(NamedTuple):
+    time: jnp.ndarray  # (B,)
+    shift: jnp.ndarray  # (B, 3): each env moves the optimum (a noisy objective with fresh draws)
+
+
+class _NoisyEnv:
+    randomization, backend, impl = None, "mjx", "jax"
+    engine = type("E", (), {"traceable": True})()
+    model = type("M", (), {"opt": type("O", (), {"iterations": 1})()})()
+
+    def reset(self, key, n, randomization=None):
+        return _Batch(jnp.zeros(n), 0.3 * jax.random.normal(key, (n, 3)))
+
+
+class _NoisyQuadratic(tuning.Objective):
+    """An Objective whose rollout is a quadratic (no simulation): the real vmapped/compiled plumbing,
+    optimum at 1 + mean(shift)."""
+
+    def __init__(self):
+        self.env, self.space, self.n_steps = _NoisyEnv(), tuning.Space(jnp.zeros(3), tuning.Free()), 10
+        self.compile_s, self._compiled, self.truncate = {}, {}, None
+
+    def rollout_loss(self, theta, state):
+        x = theta[0]
+        return jnp.mean(jnp.sum((x - 1.0 - state.shift) ** 2, -1)), {"q": jnp.asarray(0.0)}
+
+
+def test_objective_many_value_and_grad_equals_single_learners():
+    obj = _NoisyQuadratic()
+    prob = tuning.Problem(obj, batch_size=4)
+    st = prob.draw_many(jax.random.PRNGKey(1), 3)
+    assert st.shift.shape == (3, 4, 3)
+    xs = jnp.asarray(np.random.default_rng(0).normal(size=(3, 3)))
+    (ls, _), gs = obj.many_value_and_grad(xs, st)
+    for i in range(3):
+        one = jax.tree_util.tree_map(lambda a: a[i], st)
+        (l1, _), g1 = obj.value_and_grad(obj.space.unravel(xs[i]), one)
+        np.testing.assert_allclose(ls[i], l1, rtol=1e-12)
+        np.testing.assert_allclose(gs[i], obj.space.ravel(g1), rtol=1e-12)
+
+
+def test_driver_budget_history_validation_and_snapshots():
+    obj = _NoisyQuadratic()
+    prob = tuning.Problem(obj, batch_size=8)  # fresh envs per iteration
+    val = obj.env.reset(jax.random.PRNGKey(99), 256)
+    res = tuning.run(tuning.methods.gradient(optax.adam(0.1)), prob, budget_env_steps=50 * 80, validation=val)
+    h = res.history
+    assert res.stopped == "budget" and len(h) == 50 and h[-1]["env_steps"] == 50 * 80 == res.env_steps
+    assert all(b["wall_s"] > a["wall_s"] for a, b in zip(h, h[1:])) and all(r["dt_s"] > 0 for r in h)
+    # fresh draws: the training losses are noisy, the validation loss falls towards the noise floor
+    x_opt = 1.0 + np.mean(np.asarray(val.shift), 0)
+    assert res.best_val < 0.2 * h[0]["val"][0] and np.linalg.norm(res.x - x_opt) < 0.3
+    s, w, x, v = res.at(env_steps=h[9]["env_steps"])
+    assert s <= h[9]["env_steps"] and v >= res.best_val and res.at(env_steps=0) is None
+    assert res.compile_s >= 0 and res.eval_s > 0
+    res = tuning.run(tuning.methods.gradient(optax.sgd(0.0)), prob, max_iters=100, validation=val, patience=3)
+    assert res.stopped == "early_stop" and len(res.history) == 4  # lr 0: no improvement after the first
+    res = tuning.run(tuning.methods.gradient(), prob, time_limit_s=0.0, max_iters=10)
+    assert res.stopped == "time" and len(res.history) == 1 and np.isnan(res.best_val)
+    with pytest.raises(ValueError, match="budget"):
+        tuning.run(tuning.methods.gradient(), prob)
+
+
+def test_many_learners_return_all_and_the_best_by_validation():
+    obj = _NoisyQuadratic()
+    prob = tuning.Problem(obj, batch_size=8)
+    val = obj.env.reset(jax.random.PRNGKey(99), 256)
+    m = tuning.methods.many(3, optax.adam(0.1), lr_scales=[0.0, 0.1, 1.0])
+    res = tuning.run(m, prob, max_iters=30, validation=val)
+    assert res.final_x.shape == (3, 3) and len(res.final_val) == 3 and res.env_steps == 30 * 3 * 80
+    assert np.argmin(res.final_val) == 2 and res.final_val[0] > res.final_val[1] > res.final_val[2]
+    np.testing.assert_allclose(res.final_x[0], 0.0)  # lr scale 0: never moved
+    # the answer: the best validation loss over learners and iterations (the last snapshot)
+    assert res.best_val <= min(res.final_val) and res.snapshots[-1][3] == res.best_val
+    np.testing.assert_allclose(float(obj.population(res.x[None], val)[0][0]), res.best_val, rtol=1e-12)
+    # task variants: one Randomization per learner (here any object the env's reset accepts)
+    prob_v = tuning.Problem(obj, batch_size=8, variants=["a", "b", "c"])
+    assert prob_v.draw_many(jax.random.PRNGKey(0), 3).shift.shape == (3, 8, 3)
+    with pytest.raises(ValueError, match="variants"):
+        prob_v.draw_many(jax.random.PRNGKey(0), 2)
+
+
+@pytest.mark.parametrize("name", ["cmaes", "sep_cmaes", "snes", "random", "bo"])
+def test_blackbox_methods_behind_the_driver(name):
+    obj = _NoisyQuadratic()
+    prob = tuning.Problem(obj, batch_size=8)
+    val = obj.env.reset(jax.random.PRNGKey(99), 256)
+    kw = dict(n_init=4) if name == "bo" else dict(popsize=8)
+    if name in ("bo", "random"):
+        kw["box"] = 2.0  # the optimum (1, 1, 1) in a box of [-2, 2]^3
+    m = tuning.METHODS[name](**kw)
+    iters = 12 if name == "bo" else 20
+    res = tuning.run(m, prob, max_iters=iters, validation=val)
+    per = 1 if name == "bo" else 8
+    assert res.env_steps == iters * per * 80 and len(res.history) == iters
+    v0 = float(obj.population(jnp.zeros((1, 3)), val)[0][0])  # the start x0 = 0: loss about 3
+    assert res.best_val < 0.5 * v0, (res.best_val, v0)
+
+
 # ------------------------------------------------------------------------------------------ MJX gradients
 
 
-def _fd(f, x, eps):
-    g = np.zeros_like(x)
-    for i in range(x.size):
-        e = np.zeros_like(x)
-        e[i] = eps[i]
-        g[i] = (f(x + e) - f(x - e)) / (2 * eps[i])
-    return g
-
-
-def _assert_grad_matches_fd(obj, states, eps_rel, eps_abs, n_random=3, seed=0):
+def _assert_grad_matches_fd(obj, states, eps_rel, eps_abs, theta=None, seed=0):
     """Reverse-mode gradient vs central finite differences (float64) along directions u: g.u == dL/du.
 
-    Directions: the gradient itself and ``n_random`` Gaussian ones (each mixes every coordinate, so a wrong
-    component shows up), plus the coordinate of the largest gradient entry; a few rollouts instead of 2 d.
+    Two directions: the gradient itself (catches a wrong scale or sign) and a Gaussian one, made orthogonal
+    to the gradient, so that AD says dL/du = 0 exactly and the finite difference measures the component of
+    the true gradient that AD missed (any wrong entry shows up: u mixes every coordinate). 4 rollouts.
     """
     sp = obj.space
-    theta = sp.init()
+    theta = sp.init() if theta is None else theta
     (v, terms), g = obj.value_and_grad(theta, states)
     g = np.asarray(sp.ravel(g))
     assert np.isfinite(float(v)) and np.all(np.isfinite(g)) and np.linalg.norm(g) > 0
@@ -175,85 +343,93 @@ def _assert_grad_matches_fd(obj, states, eps_rel, eps_abs, n_random=3, seed=0):
     # the compiled value_and_grad program (a forward-only program would be one more compile)
     f = lambda x: float(obj.value_and_grad(sp.unravel(jnp.asarray(x)), states)[0][0])  # noqa: E731
     scale = np.maximum(np.abs(x0) * eps_rel, eps_abs)  # per-coordinate step scale
-    rng = np.random.default_rng(seed)
-    dirs = [g / np.linalg.norm(g), np.eye(g.size)[np.argmax(np.abs(g))]]
-    dirs += [u / np.linalg.norm(u) for u in rng.normal(size=(n_random, g.size))]
-    for u in dirs:
-        h = 1.0
-        step = scale * u * h
+    gs = g * scale  # the gradient in the scaled coordinates
+    r = np.random.default_rng(seed).normal(size=g.size)
+    r -= (r @ gs) / (gs @ gs) * gs
+    for u in (gs / np.linalg.norm(gs), r / np.linalg.norm(r)):
+        step = scale * u
         fd = (f(x0 + step) - f(x0 - step)) / 2.0  # = dL/dh along (scale * u)
-        ad = float(g @ (scale * u))
-        ref = max(abs(fd), 1e-3 * float(np.linalg.norm(g * scale)))
+        ad = float(g @ step)
+        ref = max(abs(fd), 1e-3 * float(np.linalg.norm(gs)))
         assert abs(ad - fd) <= 1e-4 * ref + 1e-12, (u, ad, fd)
     return float(v), terms
 
 
+ALL_TERMS = dict(force=1.0, tracking=0.3, orientation=0.3, effort=1.0, torque_rate=0.1, overshoot=0.1, settling=0.1)
+
+
 @pytest.fixture(scope="module")
-def free_space():
-    """Panda reaching a random pose in free space: 2 randomized envs, 25 steps, Gains in a log-bounded space."""
-    cfg = ix.ControllerConfig(n_joints=7, **FAST)
-    env = tuning.make_env(load_robot("panda"), task=Reach(offset=(0.1, 0.1, 0.1)), controller=cfg,
-                          randomization=tuning_randomization())
-    loss = tuning.Loss(dict(tracking=1.0, orientation=0.5, effort=1.0, torque_rate=0.1, overshoot=0.1,
-                            settling=0.1))
-    obj = tuning.Objective(env, tuning.gains_space(), loss, n_steps=25)
-    return obj, env.reset(jax.random.PRNGKey(0), 2)
+def table():
+    """One compiled differentiable objective for the free-space and the contact checks: the wiping Panda on
+    the table (randomized payload, joint damping and friction), 1 env x 20 steps, truncation and checkpointing
+    on (as the experiment runs), physical parameters with z stiffness exactly 0. Two B = 1 states of the same
+    shapes: ``contact`` starts pressed on the table (settled 2.5 s on the C engine with the sim's default,
+    filtered controller), ``free`` starts from the robot's home pose, above the table (no contact in 20 ms)."""
+    from impedax.sim import Randomization
+    from impedax.sim.tool import wiping_robot
+
+    robot = wiping_robot("panda")  # table scene, compliant spherical pad on the flange
+    gains = Gains.wiping()
+    pre = Env(robot, task=Wipe(move_start=1e9), backend="mujoco")
+    st, traj, _ = rollout(pre, pre.reset(jax.random.PRNGKey(0), 1), impedance_policy, gains, 2500,
+                          record=("q", "position", "orientation", "contact_force"), metrics=False)
+    assert abs(float(traj["contact_force"][-1, 0, 0]) - 10.0) < 1.0  # settled, pressing 10 N
+    task = Wipe(speed=0.1, move_start=0.0, score_start=0.0, surface_z=pre.task.surface_z, start_xy=pre.task.start_xy)
+    env = tuning.make_env(robot, task=task, controller=ix.ControllerConfig(n_joints=7, **FAST),
+                          randomization=Randomization(payload_mass=(0.0, 0.3), joint_damping_scale=(0.7, 1.3),
+                                                      friction_scale=(0.7, 1.3)))
+    free = env.reset(jax.random.PRNGKey(2), 1)  # from the home pose, above the table
+    env.home = HomePose(q=np.asarray(traj["q"][-1, 0]), position=np.asarray(traj["position"][-1, 0]),
+                        orientation=np.asarray(traj["orientation"][-1, 0]))
+    contact = env.reset(jax.random.PRNGKey(1), 1)
+    # physical parameters directly (Free): the gradient at K_z = 0 exactly must be finite
+    space = tuning.Space(gains, Gains(tuning.Free(), tuning.Fixed(), tuning.Free(), tuning.Free(), tuning.Free()))
+    assert float(space.constrain(space.init()).stiffness[2]) == 0.0
+    obj = tuning.Objective(env, space, tuning.Loss(ALL_TERMS), n_steps=20, truncate=20, checkpoint=True)
+    return obj, free, contact
+
+
+@pytest.mark.slow
+def test_gradient_in_free_space_and_in_contact_matches_finite_differences(table):
+    obj, free, contact = table
+    sp = obj.space
+    # at K_z = 0 exactly the gradient is finite (in contact: the force loop's axis)
+    (_, _), g0 = obj.value_and_grad(sp.init(), contact)
+    assert np.all(np.isfinite(np.asarray(sp.ravel(g0))))
+    # finite differences where every probe keeps K_z >= 0 (a negative stiffness is an invalid command: the
+    # controller substitutes a safe one, a jump no derivative describes)
+    theta = sp.unconstrain(sp.initial.replace(stiffness=sp.initial.stiffness.at[2].set(2e-3)))
+    v, terms = _assert_grad_matches_fd(obj, free, eps_rel=1e-5, eps_abs=1e-3, theta=theta)
+    assert set(terms) == set(ALL_TERMS)
+    assert abs(float(terms["force"]) - 1.0) < 1e-9  # no contact force at all: free space the whole time
+    v, terms = _assert_grad_matches_fd(obj, contact, eps_rel=1e-5, eps_abs=1e-3, theta=theta)  # roundoff-limited below
+    assert float(terms["force"]) < 0.1  # in contact the whole time: |f - 10 N| / 10 N small
+
+
+@pytest.mark.slow
+def test_tune_and_driver_decrease_loss(table, tmp_path):
+    """The plain loop (tune) and the driver's gradient method on the compiled objective of the gradient test."""
+    obj, free, _ = table
+    # relative steps, elementwise (the parameters are physical: N/m next to damping ratios)
+    rel = optax.stateless(lambda u, p: jax.tree_util.tree_map(lambda a, b: a * jnp.abs(b), u, p))  # K_z stays 0
+    opt = optax.chain(optax.adam(0.03), rel)
+    res = tuning.tune(obj, free, opt, n_iters=3, clip_norm=None, progress=False, out_dir=tmp_path)
+    losses = [h["loss"] for h in res.history]
+    assert len(losses) == 3 and losses[0] > losses[1] > losses[2], losses
+    g = tuning.load_gains(tmp_path / "best_params.json")
+    np.testing.assert_allclose(g.stiffness, res.params.stiffness, rtol=1e-12)
+    (loss_best, _), _ = obj.value_and_grad(obj.space.unconstrain(g), free)
+    np.testing.assert_allclose(float(loss_best), res.best_loss, rtol=1e-6)
+    prob = tuning.Problem(obj, batch_size=1, fresh=False)
+    prob._fixed[1] = free
+    r = tuning.run(tuning.methods.gradient(opt, clip_norm=None), prob, max_iters=3)
+    np.testing.assert_allclose([h["loss"] for h in r.history], losses, rtol=1e-9)  # the same three steps
+    assert r.env_steps == 3 * 20 and r.stopped == "iterations"
 
 
 def load_robot(name, scene=None):
     from impedax.robots import load
     return load(name, scene=scene)
-
-
-def tuning_randomization():
-    from impedax.sim import Randomization
-    return Randomization(payload_mass=(0.0, 1.0), joint_damping_scale=(0.7, 1.3), friction_scale=(0.7, 1.3),
-                         q_noise=0.05)
-
-
-@pytest.mark.slow
-def test_gradient_free_space_matches_finite_differences(free_space):
-    obj, states = free_space
-    v, terms = _assert_grad_matches_fd(obj, states, eps_rel=0.0, eps_abs=1e-5)  # theta is O(1)
-    assert set(terms) == {"tracking", "orientation", "effort", "torque_rate", "overshoot", "settling"}
-
-
-@pytest.mark.slow
-def test_tune_decreases_loss(free_space, tmp_path):
-    obj, states = free_space  # the compiled objective of the gradient test
-    res = tuning.tune(obj, states, optax.adam(0.2), n_iters=6, progress=False, out_dir=tmp_path)
-    losses = [h["loss"] for h in res.history]
-    # 25 ms horizons: most of the loss is the initial reach error no gains can remove in time; descent shows as a
-    # steady decrease (measured: 154.20 -> 153.80 in 4 steps)
-    assert len(losses) == 6 and losses[0] > losses[1] > losses[2] and res.best_loss < 0.999 * losses[0], losses
-    g = tuning.load_gains(tmp_path / "best_params.json")
-    np.testing.assert_allclose(g.stiffness, res.params.stiffness, rtol=1e-12)
-    (loss_best, _), _ = obj.value_and_grad(obj.space.unconstrain(g), states)
-    np.testing.assert_allclose(float(loss_best), res.best_loss, rtol=1e-6)
-
-
-@pytest.mark.slow
-def test_gradient_in_contact_with_table_matches_finite_differences():
-    """Wiping: the flange starts pressed on the table (settled for 2.5 s on the C engine), z stiffness exactly 0."""
-    from impedax.sim.tool import wiping_robot
-
-    robot = wiping_robot("panda")  # table scene, compliant spherical pad on the flange
-    gains = Gains.wiping()
-    cfg = ix.ControllerConfig(n_joints=7, **FAST)
-    pre = Env(robot, task=Wipe(move_start=1e9), backend="mujoco")  # the sim's default (filtered) controller
-    st, traj, _ = rollout(pre, pre.reset(jax.random.PRNGKey(0), 1), impedance_policy, gains, 2500,
-                          record=("q", "position", "orientation", "contact_force"), metrics=False)
-    assert abs(float(traj["contact_force"][-1, 0, 0]) - 10.0) < 1.0  # settled, pressing 10 N
-    task = Wipe(speed=0.1, move_start=0.0, score_start=0.0, surface_z=pre.task.surface_z, start_xy=pre.task.start_xy)
-    env = tuning.make_env(robot, task=task, controller=cfg)
-    env.home = HomePose(q=np.asarray(traj["q"][-1, 0]), position=np.asarray(traj["position"][-1, 0]),
-                        orientation=np.asarray(traj["orientation"][-1, 0]))
-    # physical parameters directly (Free): the gradient at K_z = 0 exactly must be finite
-    space = tuning.Space(gains, Gains(tuning.Free(), tuning.Fixed(), tuning.Free(), tuning.Free(), tuning.Free()))
-    assert float(space.constrain(space.init()).stiffness[2]) == 0.0
-    obj = tuning.Objective(env, space, tuning.wiping_loss(), n_steps=20, truncate=20, checkpoint=True)
-    v, terms = _assert_grad_matches_fd(obj, env.reset(jax.random.PRNGKey(1), 1), eps_rel=1e-5, eps_abs=1e-3)  # roundoff-limited below
-    assert float(terms["force"]) < 0.1  # in contact the whole time: |f - 10 N| / 10 N small
 
 
 def test_filter_env_passes_traced_filters_to_the_controller():

@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import Sequence
 
 from impedax.cli._args import DEFAULT_ENVS, UsageError  # noqa: F401 (re-exported for the subcommands)
-from impedax.cli._gains import gains_dict, make_gains  # noqa: F401
+from impedax.cli._gains import gains_dict, make_gains, make_policy  # noqa: F401
 
 
 def _say(*a, **k) -> None:

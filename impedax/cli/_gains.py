@@ -99,8 +99,38 @@ def make_gains(args):
                  jnp.asarray(g["nullspace_damping_factor"], f), None if d is None else jnp.asarray(d, f))
 
 
+def make_policy(args):
+    """``(policy, params)``: a ``--gains`` file that names a policy other than the impedance one (a gain
+    schedule, an MLP: :func:`impedax.tuning.load_policy`) runs that policy with its parameters; anything else
+    is :func:`impedax.sim.impedance_policy` with :func:`make_gains`."""
+    from impedax import sim
+
+    if args.gains and Path(args.gains).is_file():
+        try:
+            doc = json.loads(Path(args.gains).read_text())
+        except ValueError:
+            doc = None
+        if isinstance(doc, dict) and doc.get("format") and doc.get("policy") not in (None, "impedance"):
+            from impedax import tuning
+
+            if any(getattr(args, k, None) is not None for k in ("stiffness", "damping_factor", "nullspace_stiffness")):
+                raise UsageError(f"--gains {args.gains}: a {doc['policy']} policy file; gain flags do not apply")
+            try:
+                policy, params, _ = tuning.load_policy(args.gains)
+            except ValueError as e:
+                raise UsageError(f"--gains {args.gains}: {e}") from None
+            return policy, params
+    return sim.impedance_policy, make_gains(args)
+
+
 def gains_dict(gains) -> dict:
     import numpy as np
+
+    if not all(hasattr(gains, k) for k in ("stiffness", "damping_factors")):  # a schedule, MLP weights, ...
+        import jax
+
+        return dict(policy_params=type(gains).__name__,
+                    n_params=int(sum(np.size(x) for x in jax.tree_util.tree_leaves(gains))))
 
     out = dict(stiffness=np.asarray(gains.stiffness).tolist(),
                damping_factors=np.asarray(gains.damping_factors).tolist(),

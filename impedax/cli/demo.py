@@ -5,7 +5,7 @@ from __future__ import annotations
 import time
 
 from impedax.cli._common import (DEFAULT_ENVS, _cpu_mjx_warning, _hooke_line, _device_line, _out_dir, _resolve_backend, _save_config, _say,
-                                 _setup_jax, _throughput_line, gains_dict, make_env, make_gains, metrics_table,
+                                 _setup_jax, _throughput_line, gains_dict, make_env, make_gains, make_policy, metrics_table,
                                  run_rollout, write_json)
 
 
@@ -20,7 +20,7 @@ def run(args) -> int:
 
     backend = _resolve_backend(args.backend)
     B = args.envs or DEFAULT_ENVS[backend]
-    gains = make_gains(args)
+    policy, gains = make_policy(args)  # a --gains file may name a schedule or MLP policy
     robot, env = make_env(args, backend)
     _cpu_mjx_warning(backend, B, args.steps)
     _say(f"impedax demo: {robot.name} ({robot.n_joints} joints), task {args.task}, {B} envs x {args.steps} steps "
@@ -28,7 +28,7 @@ def run(args) -> int:
     state = env.reset(jax.random.PRNGKey(args.seed), B)
     force = "force_error" in env.task.metrics  # a force-control task: record and plot the contact force
     record = ("tracking_error", "tau") + (("contact_force", "commanded_force", "active") if force else ())
-    _, traj, per_env, timing = run_rollout(env, state, sim.impedance_policy, gains, args.steps, record,
+    _, traj, per_env, timing = run_rollout(env, state, policy, gains, args.steps, record,
                                            args.progress, f"{robot.name} x{B} ({backend})")
     summary = sim.summarize(per_env)
     _say()

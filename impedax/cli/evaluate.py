@@ -7,7 +7,7 @@ import json
 import time
 
 from impedax.cli._common import (_cpu_mjx_warning, _device_line, _out_dir, _resolve_backend, _save_config, _say,
-                                 _setup_jax, _throughput_line, gains_dict, make_env, make_gains, metrics_table,
+                                 _setup_jax, _throughput_line, gains_dict, make_env, make_gains, make_policy, metrics_table,
                                  run_rollout, write_json)
 
 
@@ -22,20 +22,20 @@ def run(args) -> int:
 
     backend = _resolve_backend(args.backend)
     B = args.envs or {"mujoco": 256, "mjx": 4096}[backend]
-    gains = make_gains(args)
+    policy, gains = make_policy(args)  # a --gains file may name a schedule or MLP policy
     robot, env = make_env(args, backend)
     _cpu_mjx_warning(backend, B, args.steps)
     _say(f"impedax evaluate: {robot.name}, task {args.task}, {B} envs x {args.steps} steps, randomization "
          f"{args.randomize}, backend {backend}, on {_device_line()}")
-    runs = [("gains", gains)]
+    runs = [("gains", policy, gains)]
     if args.baseline:
         args_default = argparse.Namespace(**{**vars(args), "gains": None, "stiffness": None, "damping_factor": None,
                                              "nullspace_stiffness": None})
-        runs.append(("default", make_gains(args_default)))
+        runs.append(("default", sim.impedance_policy, make_gains(args_default)))
     state = env.reset(jax.random.PRNGKey(args.seed), B)  # the same envs for every run
     results, per_envs = {}, []
-    for name, g in runs:
-        _, _, per_env, timing = run_rollout(env, state, sim.impedance_policy, g, args.steps, (), args.progress,
+    for name, pol, g in runs:
+        _, _, per_env, timing = run_rollout(env, state, pol, g, args.steps, (), args.progress,
                                             f"{name}: {robot.name} x{B}")
         summary = sim.summarize(per_env)
         results[name] = dict(gains=gains_dict(g), summary=summary, per_env=per_env, timing=timing)
@@ -46,7 +46,7 @@ def run(args) -> int:
     keys = ["rms_position_error", "final_position_error", "rms_orientation_error", "peak_torque_ratio"]
     if "force_error" in env.task.metrics:
         keys[2] = "force_error"
-    plotting.plot_metric_distributions(per_envs, keys=keys, labels=[n for n, _ in runs], path=out / "metrics.png",
+    plotting.plot_metric_distributions(per_envs, keys=keys, labels=[n for n, _, _ in runs], path=out / "metrics.png",
                                        title=f"{robot.name}, {args.task}: {B} randomized envs")
     write_json(out / "metrics.json", dict(command="evaluate", robot=robot.name, task=args.task, backend=backend,
                                           n_envs=B, n_steps=args.steps, randomize=args.randomize,

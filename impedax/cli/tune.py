@@ -25,6 +25,25 @@ def run(args) -> int:
     return run_tune(args)
 
 
+def _run_method(args, tuning, obj, opt, B, val, out):
+    """``--method`` other than 'gradient': :func:`impedax.tuning.run` (fresh envs each iteration, the answer
+    chosen on ``val``), returned in the shape of :class:`impedax.tuning.TuneResult` for the outputs below."""
+    import jax
+    import numpy as np
+
+    m = args.method
+    if m == "many":
+        meth = tuning.methods.many(8, opt, lr_scales=np.geomspace(0.25, 4.0, 8))
+    else:
+        meth = tuning.METHODS[m](**({} if m == "bo" else dict(popsize=16)))
+    r = tuning.run(meth, tuning.Problem(obj, batch_size=B, key=jax.random.PRNGKey(args.seed + 1)), max_iters=args.iterations,
+                   validation=val, val_pad=16 if m != "many" else 8, patience=args.patience, progress=args.progress,
+                   out_dir=out)
+    hist = [dict(h, loss=h.get("best_val", h["loss"])) for h in r.history]  # validation loss: comparable
+    return tuning.TuneResult(params=r.params, theta=obj.space.unravel(r.x), best_loss=r.best_val, history=hist,
+                             stopped=r.stopped, compile_s=r.compile_s)
+
+
 def run_tune(args) -> int:
     if args.backend == "mujoco":
         raise UsageError("tune differentiates MJX rollouts: use --backend mjx (or auto); MuJoCo's C engine is "
@@ -62,8 +81,11 @@ def run_tune(args) -> int:
          f"{args.iterations} iterations of {args.optimizer}(lr={args.lr}), randomization {args.randomize}, "
          f"on {_device_line()}")
     states = env.reset(jax.random.PRNGKey(args.seed), B)
-    res = tuning.tune(obj, states, opt, n_iters=args.iterations, patience=args.patience, progress=args.progress,
-                      out_dir=out)
+    if getattr(args, "method", "gradient") == "gradient":
+        res = tuning.tune(obj, states, opt, n_iters=args.iterations, patience=args.patience, progress=args.progress,
+                          out_dir=out)
+    else:
+        res = _run_method(args, tuning, obj, opt, B, env.reset(jax.random.PRNGKey(args.seed + 500), B), out)
     hist = res.history
     if not hist:
         raise RuntimeError(f"tuning stopped before the first iteration ({res.stopped})")

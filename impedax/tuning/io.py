@@ -4,12 +4,16 @@
 File format (``"format": "impedax.tuned/1"``)::
 
     {"format": "impedax.tuned/1",
+     "policy": "impedance",              # optional: which policy runs these params (see POLICIES); default
+                                         # from the params' type (Gains: impedance, GainSchedule: schedule,
+                                         # ForceGains: force_feedback; MLP weights need "mlp")
      "params": <tagged pytree>,          # e.g. {"type": "Gains", "stiffness": [...6], "damping_factors": [...6],
                                          #       "nullspace_stiffness": 10.0, "nullspace_damping_factor": 1.0,
                                          #       "damping": null}
      "meta": {...}}                      # free-form (loss, task, ...)
 
-Tagged pytrees: ``Gains``, ``FilterParams``, ``WithFilters`` and ``Command`` (by field), lists/tuples
+Tagged pytrees: ``Gains``, ``GainSchedule``, ``ForceGains``, ``FilterParams``, ``WithFilters`` and ``Command``
+(by field), lists/tuples
 (``{"type": "tuple", "items": [...]}``), dicts, arrays (nested lists) and numbers.
 """
 
@@ -25,11 +29,24 @@ import numpy as np
 
 import impedax as ix
 from impedax.filters import FilterParams
-from impedax.sim.policies import Gains
+from impedax.sim import policies as _pol
+from impedax.sim.policies import ForceGains, Gains, GainSchedule
 from impedax.tuning.objective import WithFilters
 
 FORMAT = "impedax.tuned/1"
-_TYPES = {"Gains": Gains, "FilterParams": FilterParams, "WithFilters": WithFilters, "Command": ix.Command}
+_TYPES = {"Gains": Gains, "GainSchedule": GainSchedule, "ForceGains": ForceGains, "FilterParams": FilterParams,
+          "WithFilters": WithFilters, "Command": ix.Command}
+
+#: Policies a gains file can name: ``(observation, params, key) -> Command``.
+POLICIES = {"impedance": _pol.impedance_policy, "schedule": _pol.schedule_policy,
+            "mlp": _pol.mlp_variable_impedance, "force_feedback": _pol.force_feedback_policy,
+            "tracking": _pol.tracking_policy}
+
+
+def default_policy_name(params) -> Optional[str]:
+    """The policy of a parameter pytree by its type (``None``: the type does not say, e.g. MLP weights)."""
+    p = params.policy if isinstance(params, WithFilters) else params
+    return {Gains: "impedance", GainSchedule: "schedule", ForceGains: "force_feedback"}.get(type(p))
 
 
 def params_to_json(p) -> Any:
@@ -71,11 +88,17 @@ def params_from_json(d) -> Any:
     return jnp.asarray(d, jnp.result_type(float))
 
 
-def save_gains(path: Union[str, Path], params, meta: Optional[dict] = None) -> Path:
-    """Write tuned parameters (``Gains``, ``WithFilters``, a schedule, MLP weights, ...) to ``path`` (JSON)."""
+def save_gains(path: Union[str, Path], params, meta: Optional[dict] = None, policy: Optional[str] = None) -> Path:
+    """Write tuned parameters (``Gains``, ``WithFilters``, a ``GainSchedule``, MLP weights, ...) to ``path``
+    (JSON). ``policy``: the name (:data:`POLICIES`) of the policy that runs them (default from the type)."""
+    policy = policy or default_policy_name(params)
+    if policy is not None and policy not in POLICIES:
+        raise ValueError(f"unknown policy {policy!r}; known: {sorted(POLICIES)}")
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     doc = dict(format=FORMAT, params=params_to_json(params), meta=_jsonable(meta or {}))
+    if policy is not None:
+        doc["policy"] = policy
     path.write_text(json.dumps(doc, indent=1))
     return path
 
@@ -87,6 +110,20 @@ def load_gains(path: Union[str, Path], with_meta: bool = False):
         raise ValueError(f"{path}: not an impedax tuned-parameter file (format {doc.get('format')!r})")
     p = params_from_json(doc["params"])
     return (p, doc.get("meta", {})) if with_meta else p
+
+
+def load_policy(path: Union[str, Path]):
+    """``(policy_fn, params, meta)`` of a gains file: the policy it names (or its params' type implies) and
+    its parameters, ready for :func:`impedax.sim.rollout` / :func:`impedax.sim.evaluate` (``WithFilters``:
+    the policy part; apply the filters with :func:`apply_to_config`)."""
+    doc = json.loads(Path(path).read_text())
+    params, meta = load_gains(path, with_meta=True)
+    name = doc.get("policy") or default_policy_name(params)
+    if name is None:
+        raise ValueError(f"{path}: the file does not name its policy (save it with policy=...)")
+    if name not in POLICIES:
+        raise ValueError(f"{path}: unknown policy {name!r}; known: {sorted(POLICIES)}")
+    return POLICIES[name], (params.policy if isinstance(params, WithFilters) else params), meta
 
 
 def apply_to_command(command: ix.Command, params) -> ix.Command:

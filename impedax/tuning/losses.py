@@ -12,6 +12,8 @@ over envs. Built-in terms (all dimensionless or in SI units, documented per term
                    default 0.05 rad)
 ``force``          mean over scored (``active``) steps of ``((f - f_cmd) / f_cmd)^2``: normal contact force vs
                    the commanded normal force
+``force_smooth``   ``force`` on the force low-passed over ``force_tau`` [s] (first-order, causal): the same
+                   target, without the per-step contact chatter (a smoother loss to differentiate)
 ``effort``         mean over steps and joints of ``(tau / tau_max)^2`` (controller torque, before bias
                    compensation)
 ``torque_rate``    mean over steps and joints of ``(delta tau / delta_tau_max)^2``
@@ -43,7 +45,8 @@ class LossContext:
     Attributes:
       dt: control period [s]; tau_max: (A, n) torque limits [Nm]; delta_tau_max: rate limit [Nm/step];
       tau0: (B, A, n) controller torque before the first recorded step (for the first torque-rate sample).
-      position_scale [m], orientation_scale [rad], settle_band [m], settle_width [m]: scales of the terms.
+      position_scale [m], orientation_scale [rad], settle_band [m], settle_width [m], force_tau [s]: scales
+      of the terms.
     """
 
     dt: float
@@ -54,6 +57,7 @@ class LossContext:
     orientation_scale: float = 0.05
     settle_band: float = 0.005
     settle_width: float = 0.001
+    force_tau: float = 0.02
 
 
 def _safe_norm(x, axis=-1, eps=1e-12):
@@ -85,6 +89,18 @@ def force(traj, ctx: LossContext):
     return num / jnp.maximum(den, 1.0)
 
 
+def force_smooth(traj, ctx: LossContext):
+    a = float(jnp.exp(-ctx.dt / ctx.force_tau))
+    f = traj["contact_force"]
+
+    def ema(carry, x):
+        y = a * carry + (1.0 - a) * x
+        return y, y
+
+    _, fs = jax.lax.scan(ema, f[0], f)
+    return force(dict(traj, contact_force=fs), ctx)
+
+
 def effort(traj, ctx: LossContext):
     u = traj["tau_controller"] / jnp.asarray(ctx.tau_max)
     return _per_env(u * u)
@@ -113,7 +129,8 @@ def settling(traj, ctx: LossContext):
 
 
 #: Built-in terms by name.
-TERMS: Dict[str, Callable] = dict(tracking=tracking, orientation=orientation, force=force, effort=effort,
+TERMS: Dict[str, Callable] = dict(tracking=tracking, orientation=orientation, force=force, force_smooth=force_smooth,
+                                  effort=effort,
                                   torque_rate=torque_rate, overshoot=overshoot, settling=settling)
 
 
@@ -159,7 +176,8 @@ def tracking_loss(position=1.0, orientation_w=0.5, effort_w=1.0, rate_w=0.1) -> 
     return Loss(dict(tracking=position, orientation=orientation_w, effort=effort_w, torque_rate=rate_w))
 
 
-def wiping_loss(force_w=1.0, position=0.3, orientation_w=0.3, effort_w=1.0, rate_w=0.1) -> Loss:
-    """The wiping loss: normal-force tracking first, then the motion along the surface."""
-    return Loss(dict(force=force_w, tracking=position, orientation=orientation_w, effort=effort_w,
-                     torque_rate=rate_w))
+def wiping_loss(force_w=1.0, position=0.3, orientation_w=0.3, effort_w=1.0, rate_w=0.1, smooth=False) -> Loss:
+    """The wiping loss: normal-force tracking first, then the motion along the surface (``smooth``: the force
+    term on the low-passed force, ``force_smooth``)."""
+    return Loss({"force_smooth" if smooth else "force": force_w, "tracking": position, "orientation": orientation_w,
+                 "effort": effort_w, "torque_rate": rate_w})

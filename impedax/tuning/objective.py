@@ -10,6 +10,8 @@ the mean loss over a batch of envs (a :class:`impedax.sim.SimState` from ``env.r
 - :meth:`Objective.value`: the forward rollout only (for black-box methods).
 - :meth:`Objective.population`: the forward rollout of P candidate parameter vectors at once, every
   candidate on the same env batch (``vmap`` over candidates: one program of P x B envs).
+- :meth:`Objective.many_value_and_grad`: K independent gradients (K learners, each on its own env batch)
+  in one program (``vmap`` over learners).
 
 Differentiable physics needs an :class:`impedax.sim.Env` with ``backend="mjx"``, ``impl="jax"`` and
 ``solver_iterations=1``: MJX runs its constraint solver in a ``while_loop`` (not reverse-differentiable)
@@ -71,7 +73,7 @@ def make_env(robot, task=None, controller: Optional[ix.ControllerConfig] = None,
 
 def check_differentiable(env: Env):
     """Raise ``ValueError`` if ``env`` cannot be differentiated in reverse mode."""
-    if env.backend != "mjx":
+    if not env.engine.traceable:
         raise ValueError("gradients need backend='mjx' (the C engine is not differentiable)")
     if env.impl != "jax":
         raise ValueError(f"gradients need MJX impl='jax', got {env.impl!r}")
@@ -104,7 +106,7 @@ class Objective:
 
     def __init__(self, env: Env, space: Space, loss: Loss, n_steps: int, policy=impedance_policy,
                  truncate: Optional[int] = None, checkpoint: bool = False, **context):
-        if env.backend != "mjx":
+        if not env.engine.traceable:
             raise ValueError("Objective needs an MJX env (backend='mjx')")
         if int(n_steps) < 1:
             raise ValueError("n_steps must be >= 1")
@@ -135,6 +137,11 @@ class Objective:
         thetas = jax.vmap(self.space.unravel)(vecs)
         return jax.vmap(self.rollout_loss, in_axes=(0, None))(thetas, state)
 
+    def _many_value_and_grad(self, vecs, states):
+        def one(vec, st):
+            return jax.value_and_grad(lambda v: self.rollout_loss(self.space.unravel(v), st), has_aux=True)(vec)
+        return jax.vmap(one)(vecs, states)
+
     # ------------------------------------------------------------------------------------ compiled calls
 
     def _get(self, name, fn, *args):
@@ -162,6 +169,13 @@ class Objective:
         """Forward rollouts of P flat parameter vectors ``vecs`` (P, space.size) on the same env batch:
         ``(losses (P,), terms {name: (P,)})``."""
         return self._call("population", self._population_loss, jnp.asarray(vecs), state)
+
+    def many_value_and_grad(self, vecs, states):
+        """K independent gradients in one program: ``vecs`` (K, space.size) flat parameters, ``states`` K env
+        batches stacked on a leading axis (K, B, ...); returns ``((losses (K,), terms {name: (K,)}), grads
+        (K, space.size))`` (``vmap`` of :meth:`value_and_grad` over the K learners)."""
+        check_differentiable(self.env)
+        return self._call("many_value_and_grad", self._many_value_and_grad, jnp.asarray(vecs), states)
 
     def compile(self, state, methods=("value_and_grad",), population: Optional[int] = None) -> dict:
         """Compile ``methods`` ahead of time for this state's shapes (``population``: the number of

@@ -282,7 +282,8 @@ def gains_space(initial=None, translational=(10.0, 5000.0), rotational=(1.0, 500
 
 @dataclasses.dataclass(frozen=True)
 class _PerElement(Transform):
-    """One transform per element of a 1-D leaf (e.g. translational vs rotational stiffness)."""
+    """One transform per element of the last axis of a leaf (e.g. translational vs rotational stiffness; a
+    (K, 6) schedule leaf gets the same six transforms at every knot)."""
 
     parts: tuple
 
@@ -290,19 +291,31 @@ class _PerElement(Transform):
         object.__setattr__(self, "parts", tuple(parts))
 
     def forward(self, theta):
-        return jnp.stack([t.forward(theta[i]) for i, t in enumerate(self.parts)])
+        return jnp.stack([t.forward(theta[..., i]) for i, t in enumerate(self.parts)], -1)
 
     def inverse(self, x):
         x = jnp.asarray(x, float)
-        return jnp.stack([t.inverse(x[i]) for i, t in enumerate(self.parts)])
+        return jnp.stack([t.inverse(x[..., i]) for i, t in enumerate(self.parts)], -1)
 
     def element_bounds(self, n: int):
-        if n != len(self.parts):
-            raise ValueError(f"per_element: {len(self.parts)} transforms for a leaf of {n} elements")
+        m = len(self.parts)
+        if n % m:
+            raise ValueError(f"per_element: {m} transforms for a leaf of {n} elements")
         b = [t.bounds() for t in self.parts]
-        return np.asarray([x[0] for x in b], float), np.asarray([x[1] for x in b], float)
+        return (np.tile(np.asarray([x[0] for x in b], float), n // m),
+                np.tile(np.asarray([x[1] for x in b], float), n // m))
 
 
 def per_element(parts) -> Transform:
     """A transform of a 1-D leaf given one :class:`Transform` per element."""
     return _PerElement(parts)
+
+
+def schedule_space(base: Space, n_knots: int = 16, duration: float = 1.0) -> Space:
+    """A :class:`Space` over a :class:`impedax.sim.policies.GainSchedule` of ``n_knots`` knots over
+    ``duration`` [s], every knot starting at ``base.initial`` (a :class:`Gains`) with ``base``'s transforms
+    and bounds (e.g. :func:`gains_space`): ``n_knots`` x ``base.size`` parameters; the duration is fixed."""
+    from impedax.sim.policies import GainSchedule
+
+    transforms = jax.tree_util.tree_unflatten(base._treedef, base._transforms)
+    return Space(GainSchedule.constant(base.initial, n_knots, duration), GainSchedule(transforms, Fixed()))

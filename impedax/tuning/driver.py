@@ -1,0 +1,217 @@
+"""One driver for every tuning method: budget in env-steps, time limit, early stopping on a validation
+batch, a history with the env-steps and wall-clock of every iteration, and the outputs.
+
+>>> from impedax import tuning
+>>> prob = tuning.Problem(objective, batch_size=32)                      # fresh randomized envs per iteration
+>>> val = objective.env.reset(jax.random.PRNGKey(123), 256)                # the validation batch
+>>> res = tuning.run(tuning.methods.gradient(optax.adam(0.2)), prob, budget_env_steps=1e6, validation=val)
+>>> res = tuning.run(tuning.blackbox.cmaes(16), prob, budget_env_steps=1e7, validation=val)
+
+Wall-clock: every iteration is timed with ``perf_counter`` around ``update`` (results blocked on), minus the
+compile time the objective spent inside it (:attr:`Objective.compile_s`); validation rollouts are timed
+apart (``eval_s``) and not charged to the method. Env-steps count the method's training rollouts only.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import time
+from pathlib import Path
+from typing import Any, Callable, List, Optional, Union
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from impedax.tuning.methods import Method
+from impedax.tuning.problem import Problem
+
+
+@dataclasses.dataclass
+class RunResult:
+    """What :func:`run` returns.
+
+    Attributes:
+      method: the method's name.
+      x: the best flat parameter vector (lowest validation loss seen; without validation: the method's last
+        answer); params: ``space.constrain`` of it (e.g. a :class:`Gains`).
+      best_val: its validation loss (``nan`` without validation).
+      final_x: (K, d) the method's last answers (K learners for ``many``), final_val: (K,) their validation
+        losses.
+      history: one dict per iteration: ``iteration``, ``loss`` (training batch), ``env_steps`` and ``wall_s``
+        (cumulative), ``dt_s`` (this iteration), ``val`` (list of K validation losses, when evaluated),
+        ``best_val``, and the method's own ``info``.
+      snapshots: ``(env_steps, wall_s, x, val)`` whenever the best validation loss improved (the best-so-far
+        answer at any budget: for comparisons at equal env-steps or equal wall-clock).
+      stopped: "iterations", "budget", "time", "early_stop" or "non_finite".
+      compile_s: compile time spent during the run [s]; eval_s: validation time [s].
+    """
+
+    method: str
+    x: Any
+    params: Any
+    best_val: float
+    final_x: Any
+    final_val: Any
+    history: List[dict]
+    snapshots: List[tuple]
+    stopped: str
+    compile_s: float
+    eval_s: float
+
+    @property
+    def env_steps(self) -> int:
+        return self.history[-1]["env_steps"] if self.history else 0
+
+    @property
+    def wall_s(self) -> float:
+        return self.history[-1]["wall_s"] if self.history else 0.0
+
+    def at(self, env_steps: Optional[float] = None, wall_s: Optional[float] = None):
+        """The best answer found within ``env_steps`` and/or ``wall_s`` (from :attr:`snapshots`), or ``None``."""
+        best = None
+        for s, w, x, v in self.snapshots:
+            if (env_steps is None or s <= env_steps) and (wall_s is None or w <= wall_s):
+                best = (s, w, x, v)
+        return best
+
+    def curve(self, key="best_val"):
+        """(env_steps, wall_s, values) arrays of a history column."""
+        h = [r for r in self.history if key in r]
+        return (np.asarray([r["env_steps"] for r in h]), np.asarray([r["wall_s"] for r in h]),
+                np.asarray([r[key] for r in h], float))
+
+    def to_json(self, path: Union[str, Path]):
+        from impedax.tuning.io import params_to_json
+
+        out = dict(method=self.method, best_val=self.best_val, stopped=self.stopped, compile_s=self.compile_s,
+                   eval_s=self.eval_s, env_steps=self.env_steps, wall_s=self.wall_s,
+                   best_params=params_to_json(self.params), final_val=list(map(float, self.final_val)),
+                   history=self.history)
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        Path(path).write_text(json.dumps(out, indent=1, default=float))
+
+
+def _compile_total(obj) -> float:
+    return float(sum(obj.compile_s.values()))
+
+
+def run(method: Method, problem: Problem, x0=None, *, budget_env_steps: Optional[float] = None,
+        time_limit_s: Optional[float] = None, max_iters: Optional[int] = None, validation=None,
+        eval_every: int = 1, patience: Optional[int] = None, min_delta: float = 1e-3, key=None,
+        progress: bool = False, callback: Optional[Callable[[dict], Any]] = None,
+        out_dir: Optional[Union[str, Path]] = None, val_pad: int = 0, val_objective=None) -> RunResult:
+    """Run ``method`` on ``problem`` until a budget, a time limit, ``max_iters`` or early stopping.
+
+    Args:
+      method: a :class:`Method` (:mod:`impedax.tuning.methods`, :mod:`impedax.tuning.blackbox`).
+      problem: the :class:`Problem` (objective, training batch size, fresh or fixed envs).
+      x0: flat start vector (default: the space's initial parameters).
+      budget_env_steps: stop before an iteration would exceed this many training env-steps.
+      time_limit_s: stop once the method's wall-clock (compile and validation excluded) reaches this.
+      max_iters: stop after this many iterations (default: unlimited; give a budget or a time limit).
+      validation: a :class:`impedax.sim.SimState` (from ``env.reset``) on which the method's answers are
+        scored every ``eval_every`` iterations and after the last; it selects the returned answer and drives
+        early stopping. ``None``: no validation (the last answer is returned).
+      patience: stop after this many validations without a relative improvement of ``min_delta``.
+      key: PRNG key of the run (method init and every update's draws).
+      progress: a tqdm bar; callback: called with each history entry.
+      out_dir: write ``run.json`` (history, best parameters) and ``best_params.json`` (``save_gains``).
+      val_pad: score the answers through a population program of this many candidates (padded), e.g. the
+        population size of the black-box methods, so every method shares one compiled validation program.
+    """
+    if budget_env_steps is None and time_limit_s is None and max_iters is None:
+        raise ValueError("give budget_env_steps, time_limit_s or max_iters")
+    obj, sp = problem.objective, problem.space
+    vobj = obj if val_objective is None else val_objective
+    key = jax.random.PRNGKey(0) if key is None else key
+    key, kinit = jax.random.split(key)
+    x0 = sp.ravel(sp.init()) if x0 is None else jnp.asarray(x0, jnp.result_type(float))
+    state = method.init(problem, x0, kinit)
+    cost = int(method.cost(problem))
+    hist: List[dict] = []
+    snaps: List[tuple] = []
+    best_val, best_x, since, stopped = math.inf, np.asarray(x0, float), 0, "iterations"
+    final_val = np.full(1, np.nan)
+    env_steps, wall, eval_s, compile0, vcompile0 = 0, 0.0, 0.0, _compile_total(obj), _compile_total(vobj)
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+        bar = tqdm(desc=method.name, unit="it")
+
+    def validate():
+        nonlocal eval_s
+        c0, t0 = _compile_total(vobj), time.perf_counter()
+        cands = jnp.asarray(method.candidates(state), jnp.result_type(float))
+        n = cands.shape[0]
+        padded = jnp.concatenate([cands, jnp.broadcast_to(cands[-1:], (val_pad - n, cands.shape[1]))]) \
+            if val_pad > n else cands
+        v = np.asarray(vobj.population(padded, validation)[0], float)[:n]
+        eval_s += time.perf_counter() - t0 - (_compile_total(vobj) - c0)
+        return np.asarray(cands), v
+
+    i = 0
+    while max_iters is None or i < max_iters:
+        if budget_env_steps is not None and env_steps + cost > budget_env_steps:
+            stopped = "budget"
+            break
+        key, sub = jax.random.split(key)
+        c0, t0 = _compile_total(obj), time.perf_counter()
+        state, info = method.update(problem, state, sub)
+        jax.block_until_ready(state)
+        dt = time.perf_counter() - t0 - (_compile_total(obj) - c0)
+        wall += dt
+        env_steps += int(info.get("env_steps", cost))
+        loss = float(info.get("loss", math.nan))
+        h = dict(iteration=i, loss=loss, env_steps=env_steps, wall_s=wall, dt_s=dt,
+                 info={k: v for k, v in info.items() if k not in ("loss", "env_steps")})
+        last = (time_limit_s is not None and wall >= time_limit_s) or (max_iters is not None and i + 1 >= max_iters) \
+            or (budget_env_steps is not None and env_steps + cost > budget_env_steps)
+        if validation is not None and (i % max(1, eval_every) == 0 or last):
+            cands, v = validate()
+            final_val = v
+            j = int(np.argmin(np.where(np.isfinite(v), v, np.inf)))
+            if math.isfinite(v[j]) and v[j] < best_val:
+                since = 0 if (not math.isfinite(best_val) or v[j] < best_val - min_delta * abs(best_val)) else since + 1
+                best_val, best_x = float(v[j]), cands[j]
+                snaps.append((env_steps, wall, best_x, best_val))
+            else:
+                since += 1
+            h.update(val=v.tolist(), best_val=best_val)
+        hist.append(h)
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix(loss=f"{loss:.4g}", val=f"{best_val:.4g}")
+        if callback is not None:
+            callback(h)
+        i += 1
+        if i == 1 and not math.isfinite(loss):
+            stopped = "non_finite"
+            break
+        if patience is not None and validation is not None and since >= patience:
+            stopped = "early_stop"
+            break
+        if time_limit_s is not None and wall >= time_limit_s:
+            stopped = "time"
+            break
+    if bar is not None:
+        bar.close()
+    final_x = np.asarray(method.candidates(state))
+    if validation is None:
+        best_x = final_x[0]
+        best_val = math.nan
+        snaps.append((env_steps, wall, best_x, best_val))
+    res = RunResult(method=method.name, x=best_x, params=sp.constrain(sp.unravel(jnp.asarray(best_x))),
+                    best_val=best_val, final_x=final_x, final_val=final_val, history=hist, snapshots=snaps,
+                    stopped=stopped, compile_s=_compile_total(obj) - compile0 + (
+                        0.0 if vobj is obj else _compile_total(vobj) - vcompile0), eval_s=eval_s)
+    if out_dir is not None:
+        from impedax.tuning.io import save_gains
+
+        out = Path(out_dir)
+        res.to_json(out / "run.json")
+        save_gains(out / "best_params.json", res.params, meta=dict(method=method.name, best_val=best_val,
+                                                                   env_steps=res.env_steps))
+    return res

@@ -1,0 +1,129 @@
+"""Tuning methods as ``init`` / ``update`` pairs (the optax pattern) over a common driver state.
+
+A :class:`Method` works on the flat parameter vector ``x`` (``Space.ravel`` of the unconstrained
+parameters) of a :class:`~impedax.tuning.problem.Problem`:
+
+- ``init(problem, x0, key) -> state``;
+- ``update(problem, state, key) -> (state, info)`` runs one iteration (one gradient step, one
+  generation, one evaluation), ``info`` holds ``loss`` (the training-batch loss of this iteration) and
+  ``env_steps`` (simulated env-steps it cost: forward rollouts, B x T per rollout);
+- ``cost(problem) -> int``: the env-steps one ``update`` will cost (for the driver's budget);
+- ``candidates(state) -> (K, d)``: the method's current answer(s), K = 1 but for :func:`many`: what the
+  driver scores on the validation batch.
+
+:func:`impedax.tuning.driver.run` runs any method (budget, time limit, early stopping, history).
+This module holds the gradient methods; :mod:`impedax.tuning.blackbox` the black-box ones.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Callable, Optional, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+
+@dataclasses.dataclass(frozen=True)
+class Method:
+    """A tuning method (see the module docstring). ``name`` labels its results."""
+
+    name: str
+    init: Callable
+    update: Callable
+    cost: Callable
+    candidates: Callable
+
+
+def _clean(g):
+    return jnp.where(jnp.isfinite(g), g, 0.0)
+
+
+def _chain(optimizer, clip_norm):
+    opt = optimizer if optimizer is not None else optax.adam(0.1)
+    if clip_norm is not None:
+        if clip_norm <= 0:
+            raise ValueError("clip_norm must be > 0 or None")
+        opt = optax.chain(optax.clip_by_global_norm(float(clip_norm)), opt)
+    return opt
+
+
+def gradient(optimizer: Optional[optax.GradientTransformation] = None, clip_norm: Optional[float] = 1.0,
+             batch_size: Optional[int] = None, name: str = "adam") -> Method:
+    """Stochastic gradient descent with any optax optimizer (schedules included: ``optax.adam(
+    optax.cosine_decay_schedule(0.3, 200))``), reverse mode through the MJX rollout.
+
+    Every update draws its env batch from the problem (fresh randomized envs when ``problem.fresh``) of
+    ``batch_size`` envs (default: the problem's B), independent of the validation batch. Non-finite gradient
+    entries are zeroed; one iteration costs B x T env-steps (the backward pass costs wall-clock only).
+    """
+    opt = _chain(optimizer, clip_norm)
+    step = jax.jit(lambda g, s, x: _apply(opt, g, s, x))
+
+    def init(problem, x0, key):
+        x = jnp.asarray(x0, jnp.result_type(float))
+        return dict(x=x, opt=opt.init(x))
+
+    def update(problem, state, key):
+        sp, obj = problem.space, problem.objective
+        st = problem.draw(key, batch_size)
+        (loss, terms), grad = obj.value_and_grad(sp.unravel(state["x"]), st)
+        g = sp.ravel(grad)
+        x, o = step(g, state["opt"], state["x"])
+        gnorm = float(jnp.linalg.norm(g))
+        return dict(x=x, opt=o), dict(loss=float(loss), env_steps=problem.env_steps(st.time.shape[0]),
+                                      grad_norm=gnorm, terms={k: float(v) for k, v in terms.items()})
+
+    return Method(name, init, update, lambda p: p.env_steps(batch_size or p.batch_size),
+                  lambda s: s["x"][None])
+
+
+def _apply(opt, g, opt_state, x):
+    updates, opt_state = opt.update(_clean(g), opt_state, x)
+    return optax.apply_updates(x, updates), opt_state
+
+
+def many(k: int, optimizer: Optional[optax.GradientTransformation] = None, lr_scales: Optional[Sequence[float]] = None,
+         init_spread: float = 0.0, clip_norm: Optional[float] = 1.0, batch_size: Optional[int] = None,
+         name: str = "many") -> Method:
+    """K independent gradient learners in one compiled iteration (``vmap`` over learners).
+
+    Learner i draws its own env batch (fresh envs; from ``problem.variants[i]`` when the problem has task
+    variants, e.g. payload ranges), takes its own gradient and optax step. They differ by
+    ``lr_scales[i]`` (a factor on the optimizer's update, i.e. on its learning rate), by their start
+    (``x0`` plus ``init_spread`` x N(0, 1) for learners 1..K-1, from the init key: seeds) and by their
+    env draws. One iteration costs K x B x T env-steps. :func:`impedax.tuning.driver.run` scores all K
+    on the validation batch and returns the best.
+    """
+    k = int(k)
+    if k < 1:
+        raise ValueError("k must be >= 1")
+    scales = jnp.ones(k) if lr_scales is None else jnp.asarray(lr_scales, float)
+    if scales.shape != (k,):
+        raise ValueError(f"lr_scales needs {k} values, got {scales.shape}")
+    opt = _chain(optimizer, clip_norm)
+
+    def one(g, s, x, scale):
+        updates, s = opt.update(_clean(g), s, x)
+        return optax.apply_updates(x, jax.tree_util.tree_map(lambda u: scale * u, updates)), s
+
+    step = jax.jit(jax.vmap(one))
+
+    def init(problem, x0, key):
+        x0 = jnp.asarray(x0, jnp.result_type(float))
+        noise = jax.random.normal(key, (k,) + x0.shape, x0.dtype).at[0].set(0.0)
+        xs = x0[None] + init_spread * noise
+        return dict(x=xs, opt=jax.vmap(opt.init)(xs))
+
+    def update(problem, state, key):
+        st = problem.draw_many(key, k, batch_size)
+        (losses, terms), grads = problem.objective.many_value_and_grad(state["x"], st)
+        x, o = step(grads, state["opt"], state["x"], scales.astype(state["x"].dtype))
+        losses = np.asarray(losses, float)
+        return dict(x=x, opt=o), dict(loss=float(np.nanmin(losses)) if np.any(np.isfinite(losses)) else float("nan"),
+                                      losses=losses.tolist(), env_steps=k * problem.env_steps(st.time.shape[1]),
+                                      grad_norm=np.linalg.norm(np.asarray(grads), axis=-1).tolist())
+
+    return Method(name, init, update, lambda p: k * p.env_steps(batch_size or p.batch_size), lambda s: s["x"])
