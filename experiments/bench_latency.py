@@ -10,7 +10,9 @@ Rows, each timed per call (``perf_counter_ns`` around one call, torque back as a
   robot's firmware compensates gravity, ``nullspace="damped"``);
 - ``urdf-dyn-pytree-jit``, ``urdf-dyn-realtime``: the same two with the chain's dynamics compiled in
   (``nullspace="dynamic"`` on the CRBA mass matrix, ``compensate_bias=True`` on the RNEA bias), the case of a
-  robot without firmware gravity compensation; ``--no-dynamics`` leaves them out.
+  robot without firmware gravity compensation; ``realtime-dyn``: the same law from full measurements (mass
+  matrix and bias given, as from a robot's own model), which separates the cost of the law from that of the
+  dynamics; ``--no-dynamics`` leaves these out.
 
 Each row is measured twice, in two child processes: with JAX's asynchronous CPU dispatch (the default)
 and without it (``jax_cpu_enable_async_dispatch=False``, a process-global flag). Reported: p50/p99/p99.9/max
@@ -186,6 +188,16 @@ def child(mode: str, calls: int, x64: bool, dynamics: bool = True) -> dict:
             return rcd.step_joints(m[0], m[1])
 
         rows.append(dict(name="urdf-dyn-realtime", **_timed(f_drt, calls)))
+        mb = jax.jit(lambda q, dq: (lambda m: (m.mass_matrix, m.bias))(chain.measure(q, dq)))
+        full = [meas[i] + tuple(np.asarray(x, dtype) for x in mb(meas[i][0], meas[i][1])) for i in range(K)]
+        rcf = RealtimeController(cfg_dyn, cmd)
+
+        def f_frt():
+            m = full[it[0] & (K - 1)]
+            it[0] += 1
+            return rcf.step(*m)
+
+        rows.append(dict(name="realtime-dyn", **_timed(f_frt, calls)))
         # agreement: the AOT executable vs jit(chain.measure + impedax.step) from the same state
         rcd.reset()
         s, diff_dyn = ix.init(cfg_dyn, cmd), 0.0
