@@ -1,14 +1,14 @@
-"""Small dense linear algebra, unrolled for the fixed sizes of an arm (6 x 6, 6 x n, n x n).
+"""Small dense linear algebra for the fixed sizes of an arm (6 x 6, 6 x n), without library calls.
 
-Everything here is scalar (elementwise) code over the static matrix sizes: no ``dot``, no
-LAPACK/cuSOLVER/cuBLAS call, no loop, and no intermediate matrix is stacked into an array (values flow
-as Python lists of scalars; only results are stacked). Under ``vmap`` each scalar becomes a (B,) array,
-so XLA fuses a whole solve or projection into a few elementwise kernels: fast for one robot on a CPU and
-for thousands on a GPU (no batched-solver or batched-GEMM kernels, whose launches dominate a control
-step there), and differentiable.
+Products with the Jacobian are broadcast products and sums over whole arrays; the 6 x 6 Cholesky factor and
+its substitutions are unrolled scalar code over the static size. No ``dot``, no LAPACK/cuSOLVER/cuBLAS call,
+no loop: under ``vmap`` XLA fuses a solve or projection into a few elementwise kernels (a control step's
+cost on a GPU is its kernel launches), and it stays differentiable.
 
 :func:`cholesky_solve` and :func:`spd_project` have custom JVPs (implicit differentiation): forward and
 reverse mode reuse the primal's Cholesky factor instead of differentiating through the factorization.
+Whole-array products matter in reverse mode: per-entry slices of an operand transpose into one zero-padded
+copy of it per entry (measured on the CPU: 5-10x slower gradients at batch 1 024).
 """
 
 from __future__ import annotations
@@ -27,10 +27,6 @@ def _sum(terms):
     return acc
 
 
-def _dot(u, v):
-    return _sum(a * b for a, b in zip(u, v))
-
-
 def _mat(a):
     """(m, n) array -> m rows of n scalars (static slices)."""
     m, n = a.shape[-2:]
@@ -39,28 +35,6 @@ def _mat(a):
 
 def _vec(x):
     return [x[i] for i in range(x.shape[0])]
-
-
-def _mv(A, x):
-    """rows A (m x n lists) times list x (n): list (m)."""
-    return [_dot(row, x) for row in A]
-
-
-def _mtv(A, y):
-    """A^T y for rows A (m x n lists) and list y (m): list (n)."""
-    return [_sum(A[k][j] * y[k] for k in range(len(A))) for j in range(len(A[0]))]
-
-
-def _gram(A, shift=None):
-    """A A^T (+ shift I) as m x m lists (symmetric: each entry computed once)."""
-    m = len(A)
-    G = [[None] * m for _ in range(m)]
-    for i in range(m):
-        for j in range(i + 1):
-            G[i][j] = G[j][i] = _dot(A[i], A[j])
-        if shift is not None:
-            G[i][i] = G[i][i] + shift
-    return G
 
 
 def _factor(G):
@@ -95,18 +69,20 @@ def _substitute(L, inv_diag, b):
 
 
 def gram(a, shift=None):
-    """``a a^T (+ shift I)`` of a small (m, n) matrix, unrolled: symmetric (m, m); ``shift`` a scalar."""
-    return jnp.stack([jnp.stack(r) for r in _gram(_mat(a), shift)])
+    """``a a^T (+ shift I)`` of a small (m, n) matrix: symmetric (m, m), a broadcast product and a sum (no dot);
+    ``shift`` a scalar."""
+    g = jnp.sum(a[:, None, :] * a[None, :, :], axis=-1)
+    return g if shift is None else g + shift * jnp.eye(a.shape[0], dtype=g.dtype)
 
 
 def matvec(a, x):
-    """``a @ x`` for a small (m, n) matrix and an (n,) vector, unrolled: (m,)."""
-    return jnp.stack(_mv(_mat(a), _vec(x)))
+    """``a @ x`` for a small (m, n) matrix and an (n,) vector (broadcast product and sum, no dot): (m,)."""
+    return _aJ(a, x)
 
 
 def rmatvec(a, y):
-    """``a^T @ y`` for a small (m, n) matrix and an (m,) vector, unrolled: (n,)."""
-    return jnp.stack(_mtv(_mat(a), _vec(y)))
+    """``a^T @ y`` for a small (m, n) matrix and an (m,) vector (broadcast product and sum, no dot): (n,)."""
+    return _aJt(a, y)
 
 
 def _solve(a, b):
@@ -133,11 +109,11 @@ def _cholesky_solve_jvp(primals, tangents):
     m = a.shape[-1]
     if type(da) is SymbolicZero and type(db) is SymbolicZero:
         return x, jnp.zeros_like(x)
-    rhs = [jnp.zeros_like(x[0])] * m if type(db) is SymbolicZero else [db[i] for i in range(m)]
-    if type(da) is not SymbolicZero:
-        el = lambda i, j: da[i, j] if i >= j else da[j, i]  # noqa: E731 (lower triangle, symmetric)
-        rhs = [rhs[i] - _sum(el(i, k) * x[k] for k in range(m)) for i in range(m)]
-    return x, jnp.stack(_substitute(L, inv_diag, rhs), axis=0)
+    rhs = jnp.zeros_like(x) if type(db) is SymbolicZero else db
+    if type(da) is not SymbolicZero:  # whole-array products (see _spd_project_jvp): S(da) x
+        sym = jnp.tril(da) + jnp.swapaxes(jnp.tril(da, -1), -1, -2)
+        rhs = rhs - (jnp.sum(sym * x[None, :], axis=1) if x.ndim == 1 else jnp.sum(sym[:, :, None] * x[None], 1))
+    return x, jnp.stack(_substitute(L, inv_diag, [rhs[i] for i in range(m)]), axis=0)
 
 
 cholesky_solve.defjvp(_cholesky_solve_jvp, symbolic_zeros=True)
@@ -148,46 +124,57 @@ def cholesky_solve_autodiff(a, b):
     return _solve(a, b)[0]
 
 
+def _aJt(J, x):
+    """``J^T x`` for an (m, n) array J and an (m,) array x, as a broadcast product and a sum over m."""
+    return jnp.sum(J * x[:, None], axis=0)
+
+
+def _aJ(J, v):
+    """``J v`` for an (m, n) array J and an (n,) array v, as a broadcast product and a sum over n."""
+    return jnp.sum(J * v[None, :], axis=1)
+
+
 def _project(J, t, shift):
-    """Lists: ``P = t - J^T x``, ``x = (J J^T + shift I)^-1 J t``; returns (P, x, factor)."""
-    L, inv_diag = _factor(_gram(J, shift))
-    x = _substitute(L, inv_diag, _mv(J, t))
-    w = _mtv(J, x)
-    return [ti - wi for ti, wi in zip(t, w)], x, (L, inv_diag)
+    """``P = t - J^T x``, ``x = (J J^T + shift I)^-1 J t`` for arrays J (m, n), t (n,); returns (P, x, factor).
+
+    The products with J are whole-array broadcasts and sums (no per-entry slices of J: reverse mode then
+    transposes them into outer products, not into one zero-padded copy of J per entry); the m x m factor
+    and substitutions are unrolled scalar code."""
+    m = J.shape[0]
+    G = jnp.sum(J[:, None, :] * J[None, :, :], axis=-1) + shift * jnp.eye(m, dtype=J.dtype)
+    L, inv_diag = _factor(_mat(G))
+    x = jnp.stack(_substitute(L, inv_diag, _vec(_aJ(J, t))))
+    return t - _aJt(J, x), x, (L, inv_diag)
 
 
 @jax.custom_jvp
 def spd_project(jacobian, tau0, shift):
     """``tau0 - J^T (J J^T + shift I)^-1 J tau0`` for a small (m, n) ``J``, (n,) ``tau0``, scalar ``shift > 0``.
 
-    The damped nullspace projection (``shift = lambda^2``) and the SVD-free exact one (``shift = mu``),
-    unrolled (one elementwise chain, no library call). Derivatives by implicit differentiation with the
-    primal's factor (``A = J J^T + shift I``, ``x = A^-1 J tau0``, ``P`` the result):
+    The damped nullspace projection (``shift = lambda^2``) and the SVD-free exact one (``shift = mu``): no
+    library call (no dot, no LAPACK/cuSOLVER), the m x m Cholesky unrolled. Derivatives by implicit
+    differentiation with the primal's factor (``A = J J^T + shift I``, ``x = A^-1 J tau0``, ``P`` the result):
     ``v = dtau0 - dJ^T x``, ``dx = A^-1 (dJ P + J v - dshift x)``, ``dP = v - J^T dx``.
     """
-    return jnp.stack(_project(_mat(jacobian), _vec(tau0), shift)[0])
+    return _project(jacobian, tau0, shift)[0]
 
 
 def _spd_project_jvp(primals, tangents):
-    J_, t_, s_ = primals
-    dJ_, dt_, ds_ = tangents
-    J, t = _mat(J_), _vec(t_)
+    J, t, s_ = primals
+    dJ, dt, ds = tangents
     P, x, (L, inv_diag) = _project(J, t, s_)
-    out = jnp.stack(P)
     if all(type(d) is SymbolicZero for d in tangents):
-        return out, jnp.zeros_like(out)
-    n = len(t)
-    v = [jnp.zeros_like(P[0])] * n if type(dt_) is SymbolicZero else _vec(dt_)
-    rhs = [jnp.zeros_like(x[0])] * len(x)
-    if type(dJ_) is not SymbolicZero:
-        dJ = _mat(dJ_)
-        v = [vi - wi for vi, wi in zip(v, _mtv(dJ, x))]
-        rhs = _mv(dJ, P)
-    rhs = [r + jv for r, jv in zip(rhs, _mv(J, v))]
-    if type(ds_) is not SymbolicZero:
-        rhs = [r - ds_ * xi for r, xi in zip(rhs, x)]
-    dx = _substitute(L, inv_diag, rhs)
-    return out, jnp.stack([vi - wi for vi, wi in zip(v, _mtv(J, dx))])
+        return P, jnp.zeros_like(P)
+    v = jnp.zeros_like(P) if type(dt) is SymbolicZero else dt
+    rhs = jnp.zeros_like(x)
+    if type(dJ) is not SymbolicZero:
+        v = v - _aJt(dJ, x)
+        rhs = _aJ(dJ, P)
+    rhs = rhs + _aJ(J, v)
+    if type(ds) is not SymbolicZero:
+        rhs = rhs - ds * x
+    dx = jnp.stack(_substitute(L, inv_diag, _vec(rhs)))
+    return P, v - _aJt(J, dx)
 
 
 spd_project.defjvp(_spd_project_jvp, symbolic_zeros=True)
@@ -195,7 +182,7 @@ spd_project.defjvp(_spd_project_jvp, symbolic_zeros=True)
 
 def spd_project_autodiff(jacobian, tau0, shift):
     """:func:`spd_project` differentiated through the factorization (no custom JVP): a reference."""
-    return jnp.stack(_project(_mat(jacobian), _vec(tau0), shift)[0])
+    return _project(jacobian, tau0, shift)[0]
 
 
 def frobenius2(a):
