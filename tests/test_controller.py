@@ -123,17 +123,28 @@ def test_multistep_sequences():
         m, c = to_ix(meas, cmd)
         state = ix.init(cfg, c, current=ix.Command.create(**start))
         rstate = ref.init(start)
+        saturated = 0
         for k in range(60):
             if k == 30:  # a step change of every target mid-sequence
                 _, cmd = rand_case(rng, n)
                 m, c = to_ix(meas, cmd)
             meas["q"] = meas["q"] + 0.001 * meas["dq"]
             m = m.replace(q=jnp.asarray(meas["q"]))
+            prev = np.asarray(state.tau)
             tau, state, info = STEP(cfg, state, m, c)
             rtau, rstate, _ = ref.step(rstate, meas, cmd)
             assert_close(tau, rtau, what=f"tau step {k}")
             compare_state(state, rstate)
-        assert np.all(np.abs(np.asarray(info.tau_desired) - np.asarray(state.tau)) >= 0)
+            # the rate limiter: the torque moves at most delta_tau_max per step, and exactly that much on the
+            # joints whose desired change is larger (saturation), to the desired torque on the others
+            step_ = np.asarray(state.tau) - prev
+            want = np.asarray(info.tau_desired) - prev
+            sat = np.abs(want) > cfg.delta_tau_max
+            assert np.all(np.abs(step_) <= cfg.delta_tau_max + 1e-12)
+            np.testing.assert_allclose(step_[sat], np.sign(want[sat]) * cfg.delta_tau_max, atol=1e-12)
+            np.testing.assert_allclose(step_[~sat], want[~sat], atol=1e-12)
+            saturated += int(sat.any())
+        assert saturated > 0  # it really was limiting
 
 
 def test_rate_limiter_saturates():
@@ -336,6 +347,11 @@ def test_exact_projector_annihilates_task_space():
             J = jnp.asarray(rand_case(rng, n, singular=singular)[0]["jacobian"])
             tau0 = jnp.asarray(rng.normal(size=n))
             N = np.asarray(ns.projector_exact(J))
+            # the orthogonal projector onto null(J): trace = dimension of the nullspace = n - rank J
+            rank = np.linalg.matrix_rank(np.asarray(J), tol=1e-6 * np.linalg.norm(np.asarray(J), 2))
+            assert abs(np.trace(N) - (n - rank)) < 1e-9, (n, singular, np.trace(N), rank)
+            np.testing.assert_allclose(N, np.eye(n) - np.linalg.pinv(np.asarray(J), rcond=1e-6) @ np.asarray(J),
+                                       atol=1e-7 if singular else 1e-10)
             np.testing.assert_allclose(J @ N, 0, atol=1e-7 if singular else 1e-12)
             np.testing.assert_allclose(N @ N, N, atol=1e-12)
             np.testing.assert_allclose(N, N.T, atol=1e-12)
@@ -361,6 +377,18 @@ def test_dynamic_projector_leaves_task_acceleration_unchanged():
         t = np.asarray(ns.project_dynamic(jnp.asarray(J), jnp.asarray(tau0), jnp.asarray(M), 1e-9))
         # the task-space acceleration J M^-1 tau is unchanged by adding the projected torque
         np.testing.assert_allclose(J @ np.linalg.solve(M, t), 0, atol=1e-10)
+        # the closed form (Khatib): N^T = I - J^T (J M^-1 J^T)^-1 J M^-1 (the zero map also passes the line above)
+        Minv = np.linalg.inv(M)
+        NT = np.eye(n) - J.T @ np.linalg.solve(J @ Minv @ J.T, J @ Minv)
+        np.testing.assert_allclose(t, NT @ tau0, rtol=1e-9, atol=1e-10)
+        # its rank is n - rank J (= 1 here): probing with the basis vectors gives the matrix
+        cols = np.stack([np.asarray(ns.project_dynamic(jnp.asarray(J), jnp.asarray(e), jnp.asarray(M), 1e-9))
+                         for e in np.eye(n)], axis=1)
+        assert np.linalg.matrix_rank(cols, tol=1e-8) == n - 6
+        # with M = I it is the exact (orthogonal) projector
+        t_id = np.asarray(ns.project_dynamic(jnp.asarray(J), jnp.asarray(tau0), jnp.eye(n), 1e-9))
+        np.testing.assert_allclose(t_id, np.asarray(ns.project_exact(jnp.asarray(J), jnp.asarray(tau0), 1e-9)),
+                                   rtol=1e-9, atol=1e-10)
         # and through the controller: tau_nullspace of step() in dynamic mode
     cfg = ix.ControllerConfig(n_joints=7, nullspace="dynamic")
     meas, cmd = rand_case(rng)
@@ -371,6 +399,35 @@ def test_dynamic_projector_leaves_task_acceleration_unchanged():
     np.testing.assert_allclose(J @ np.linalg.solve(M, np.asarray(info.tau_nullspace)), 0, atol=1e-10)
     with pytest.raises(ValueError, match="mass_matrix"):
         ix.validate(cfg, measurement=m.replace(mass_matrix=None))
+
+
+def test_saturation_after_the_filter_with_filters_below_one():
+    """With p < 1 the order matters: impedax (as the reference) filters, then saturates, and the next step filters
+    from the saturated value. Several steps against the reference, and against the other order done by hand."""
+    rng = np.random.default_rng(14)
+    sat = dict(stiffness_max=300.0, stiffness_min=50.0, damping_max=20.0, nullspace_stiffness_max=4.0,
+               wrench_max=1.0, wrench_min=-1.0)
+    cfg = ix.ControllerConfig(n_joints=7, filter_stiffness=0.3, filter_wrench=0.3, update_frequency=1.0, **sat)
+    ref = ref_for(cfg, sat={k: np.asarray(v, float) for k, v in sat.items()})
+    meas, cmd = rand_case(rng)
+    cmd.pop("damping", None), cmd.pop("nullspace_damping", None)
+    cmd["wrench"] = np.array([5.0, -5, 0.5, 5, -5, 0.5])
+    _, start = rand_case(rng)
+    start.pop("damping", None), start.pop("nullspace_damping", None)
+    start["stiffness"] = np.full(6, 100.0)
+    state, rstate = ix.init(cfg, ix.Command.create(**start)), ref.init(start)
+    a = ix.filters.filter_coefficient(0.3, 1.0)
+    k_other = np.full(6, 100.0)  # the other order: filter the unsaturated value, saturate only what is used
+    for k in range(12):  # up past the limit, then back down: the orders differ on the way down
+        cmd["stiffness"] = np.full(6, 800.0 if k < 8 else 100.0)
+        m, c = to_ix(meas, cmd)
+        tau, state, _ = STEP(cfg, state, m, c)
+        rtau, rstate, _ = ref.step(rstate, meas, cmd)
+        assert_close(tau, rtau, what=f"tau step {k}")
+        compare_state(state, rstate)
+        k_other = (1 - a) * k_other + a * cmd["stiffness"]
+    other = np.clip(k_other, 50.0, 300.0)
+    assert np.max(np.abs(np.asarray(state.stiffness) - other)) > 10.0  # the two orders differ here
 
 
 def test_bias_added_after_rate_limiter():
@@ -416,14 +473,25 @@ def test_end_effector_frame_wrench_and_stiffness():
 
 
 def test_torque_limit_clips_output():
+    """The limit applies to the final torque (after the bias), not to the rate limiter's memory: against the
+    reference transcription (which has no limit) clipped independently."""
     rng = np.random.default_rng(31)
-    cfg = ix.ControllerConfig(n_joints=7, torque_limit=(2.0,) * 4 + (0.5,) * 3, delta_tau_max=float("inf"))
-    meas, cmd = rand_case(rng)
-    m, c = to_ix(meas, cmd)
-    tau, _, info = STEP(cfg, ix.init(cfg, c), m, c)
     lim = np.array([2.0] * 4 + [0.5] * 3)
-    assert np.all(np.abs(np.asarray(tau)) <= lim + 1e-12)
-    assert np.any(np.abs(np.asarray(info.tau_desired)) > lim)
+    for delta in (float("inf"), 0.7):
+        cfg = ix.ControllerConfig(n_joints=7, torque_limit=tuple(lim), delta_tau_max=delta, compensate_bias=True,
+                                  filter_stiffness=0.5)
+        ref = ref_for(cfg)
+        meas, cmd = rand_case(rng)
+        m, c = to_ix(meas, cmd)
+        state, rstate = ix.init(cfg, c), ref.init(cmd)
+        clipped = 0
+        for _ in range(4):
+            tau, state, info = STEP(cfg, state, m, c)
+            rtau, rstate, _ = ref.step(rstate, meas, cmd)
+            assert_close(tau, np.clip(rtau, -lim, lim), what="clipped tau")
+            assert_close(state.tau, rstate["tau"], what="limiter memory (not clipped)")
+            clipped += int(np.any(np.abs(rtau) > lim))
+        assert clipped, "the limit never applied: the test would not see a missing clip"
 
 
 def test_no_nan_torque_from_degenerate_inputs():
@@ -482,6 +550,16 @@ def test_bad_measurement_and_config_raise():
     cfg = ix.ControllerConfig(n_joints=7)
     with pytest.raises(ValueError, match="nullspace_q"):
         ix.init(cfg, ix.Command.create([0, 0, 0], [1, 0, 0, 0], np.zeros(6)))
+
+
+def test_schema_matches_the_pytree_classes():
+    """impedax.schema is the one table: each class's fields, in order, are the schema's."""
+    import dataclasses
+
+    from impedax import schema
+    for cls in (ix.Command, ix.Measurement, ix.ControllerState, ix.StepInfo, ix.FilterParams):
+        assert [f.name for f in dataclasses.fields(cls)] == [f.name for f in schema.fields(cls)], cls
+        assert set(ix.types.CORE_NDIM.get(cls, schema.core_ndim(cls))) == {f.name for f in schema.fields(cls)}
 
 
 def test_config_is_hashable_and_static():
