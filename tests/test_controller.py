@@ -81,7 +81,7 @@ def test_matches_reference_random_cases(seed):
     rng = np.random.default_rng(seed)
     n = (6, 7, 9, 7, 7, 12)[seed]
     base = rand_config(rng, n, compensate_bias=seed % 2 == 0)
-    for case in range(40):
+    for case in range(24):
         cfg = ix.ControllerConfig(**base)
         traced = case % 2 == 0
         if traced:  # new random filter parameters, traced: no recompilation

@@ -23,7 +23,7 @@ from impedax.types import Measurement  # noqa: E402
 ROOT = Path(__file__).resolve().parents[1]
 ASSETS = ROOT / "impedax" / "robots" / "assets"
 DATA = Path(__file__).resolve().parent / "data"
-REFERENCE = Path(__file__).resolve().parents[1].parent / "shared" / "reference_models"
+REFERENCE = Path(__file__).resolve().parent / "data" / "reference_models"  # vendored: tests/data/reference_models/README.md
 
 # id -> (urdf, end_link, base_link)
 CASES = {

@@ -13,7 +13,7 @@ from impedax.measure import measure_mujoco
 from impedax.robots import ROBOTS, Arm, Robot, load, load_mjcf
 from impedax.robots.loader import ASSETS
 
-REF_DIR = Path(__file__).resolve().parents[1].parent / "shared" / "reference_models"
+REF_DIR = Path(__file__).resolve().parent / "data" / "reference_models"  # vendored: tests/data/reference_models/README.md
 SCENES = (None, "floor", "table", "pair")
 
 # published limits (see the MJCF comments for the sources)
