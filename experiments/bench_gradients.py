@@ -13,6 +13,19 @@ the device's peak bytes in use after each run (a process-wide running maximum).
     python experiments/bench_gradients.py --out results/
     python experiments/bench_gradients.py --quick --out /tmp/grad   # 2 envs x 3 steps, no checkpoint
 
+Gradient options side by side (``--variants``, each ``REMAT/SOLVER_GRAD/PHYSICS``, comma-separated; the first
+is the baseline): REMAT is ``rollout(checkpoint=...)``: ``off``, ``step``, ``dots``, ``solver``, ``every:K``
+(:mod:`impedax.sim.remat`); SOLVER_GRAD is ``MJXBackend.solver_grad``: ``full`` or ``straight_through`` (the
+constraint solver's value, the unconstrained ``qacc_smooth``'s derivative); PHYSICS is ``default``,
+``no-limits`` (``mjDSBL_LIMIT``: the same physics while no joint limit is reached) or ``no-constraints``
+(``mjDSBL_CONSTRAINT``: no solver at all, but also no joint frictionloss). Each row also gives the loss and
+the largest relative gradient difference to the baseline (``loss_rel_diff``, ``grad_rel_diff``: "same
+results"), and the kernel counts of the compiled forward and value_and_grad programs (``experiments/
+bench_kernels.py``'s counter: the reverse pass's op counts).
+
+    python experiments/bench_gradients.py --horizons 50 --batches 8 --variants off/full/default,step/full/default,\
+        step/straight_through/default,solver/straight_through/default,every:10/full/default,off/full/no-limits
+
 MJX's constraint solver is a ``while_loop`` (no reverse mode) unless ``--iterations 1`` (the default here);
 the line search is a fixed-length scan. On the 2-core CPU, XLA needs minutes to compile the reverse pass
 (seen: 216 s), so even ``--quick`` takes several minutes there; the figures that matter come from a GPU.
@@ -23,6 +36,7 @@ from __future__ import annotations
 import time
 
 import _bench_common as bc
+from bench_kernels import count_kernels
 
 GOAL_RATIO = 4.0
 
@@ -52,6 +66,36 @@ def _peak_mb():
         return None
 
 
+def _variants(a):
+    if a.variants:
+        out = []
+        for v in a.variants.split(","):
+            parts = v.split("/")
+            if len(parts) != 3:
+                raise SystemExit(f"--variants: {v!r} is not REMAT/SOLVER_GRAD/PHYSICS")
+            out.append(tuple(parts))
+        return out
+    cks = {"both": ("off", "step"), "off": ("off",), "on": ("step",)}[a.checkpoint or ("off" if a.quick else "both")]
+    return [(ck, "full", "default") for ck in cks]
+
+
+def _env(a, solver_grad: str, physics: str):
+    import mujoco
+
+    import impedax.robots as robots
+    import impedax.sim as sim
+
+    env = sim.Env(robots.load(a.robot), task=sim.Reach(), backend="mjx", contacts=False,
+                  solver_iterations=a.iterations, ls_iterations=a.ls_iterations)
+    flags = {"default": 0, "no-limits": mujoco.mjtDisableBit.mjDSBL_LIMIT,
+             "no-constraints": mujoco.mjtDisableBit.mjDSBL_CONSTRAINT}
+    if physics not in flags:
+        raise SystemExit(f"unknown physics variant {physics!r}; choose from {sorted(flags)}")
+    env.model.opt.disableflags |= int(flags[physics])  # before the MJX model is put (first use)
+    env.engine.solver_grad = solver_grad
+    return env
+
+
 def main():
     p = bc.parser(__doc__.split("\n")[0], "results/gradients")
     p.add_argument("--robot", default="panda", choices=("panda", "iiwa14"))
@@ -64,11 +108,14 @@ def main():
                    help="constraint solver iterations; MJX's solver is a while_loop (not reverse-differentiable) "
                         "unless this is 1 (default 1)")
     p.add_argument("--ls-iterations", type=int, default=4, help="line-search iterations (a scan; default 4)")
+    p.add_argument("--variants", default=None,
+                   help="REMAT/SOLVER_GRAD/PHYSICS,... (see the module docstring); overrides --checkpoint")
+    p.add_argument("--no-kernels", action="store_true", help="skip the kernel counts of the compiled programs")
     a = p.parse_args()
     import jax
     import jax.numpy as jnp
+    import numpy as np
 
-    import impedax.robots as robots
     import impedax.sim as sim
 
     info = bc.machine_info()
@@ -76,31 +123,40 @@ def main():
     horizons = [int(x) for x in (a.horizons or ("3" if a.quick else "50,200,1000")).split(",")]
     batches = [int(x) for x in (a.batches or ("2" if a.quick else ("256,1024" if gpu else "4"))).split(",")]
     repeat = a.repeat or (1 if a.quick else 3)
-    env = sim.Env(robots.load(a.robot), task=sim.Reach(), backend="mjx", contacts=False,
-                  solver_iterations=a.iterations, ls_iterations=a.ls_iterations)
+    variants = _variants(a)
+    envs = {}
     gains0 = sim.Gains.default()
     rows = []
     for B in batches:
-        state = env.reset(jax.random.PRNGKey(0), B)
         for T in horizons:
-            cks = {"both": (False, True), "off": (False,), "on": (True,)}[a.checkpoint or ("off" if a.quick else "both")]
-            for ck in cks:
-                def loss(g, st, T=T, ck=ck):
+            forward_done, base = {}, None
+            for remat, solver_grad, physics in variants:
+                key = (solver_grad, physics)
+                if key not in envs:
+                    envs[key] = _env(a, solver_grad, physics)
+                env = envs[key]
+                state = env.reset(jax.random.PRNGKey(0), B)
+                ck = False if remat == "off" else remat
+
+                def loss(g, st, T=T, ck=ck, env=env):
                     _, _, m = sim.rollout(env, st, params=g, n_steps=T, record=(), metrics=True, checkpoint=ck,
                                           jit=False)
                     return jnp.mean(m["rms_position_error"]) + 0.1 * jnp.mean(m["rms_orientation_error"])
 
-                row = dict(batch=B, horizon=T, checkpoint=ck)
+                row = dict(batch=B, horizon=T, checkpoint=remat, solver_grad=solver_grad, physics=physics)
                 todo = [("forward", jax.jit(loss)), ("grad", jax.jit(jax.value_and_grad(loss)))]
-                if ck and rows and rows[-1]["horizon"] == T and rows[-1]["batch"] == B:
-                    # jax.checkpoint changes only reverse mode: reuse the forward figures
-                    prev = rows[-1]
-                    row.update({k: v for k, v in prev.items() if k.startswith("forward_")})
+                if physics in forward_done:  # remat and solver_grad change only reverse mode
+                    row.update(forward_done[physics])
                     todo = todo[1:]
                 for name, f in todo:
                     t0 = time.perf_counter()
                     compiled = f.lower(gains0, state).compile()
                     row[f"{name}_compile_s"] = time.perf_counter() - t0
+                    if not a.no_kernels:
+                        kc = count_kernels(compiled.as_text())
+                        row[f"{name}_kernels"] = kc["kernels"]
+                        row[f"{name}_library_calls"] = kc["library_calls"]
+                        row[f"{name}_while_loops"] = kc["while_loops"]
                     out = jax.block_until_ready(compiled(gains0, state))
                     best = float("inf")
                     for _ in range(repeat):
@@ -113,10 +169,20 @@ def main():
                     pk = _peak_mb()
                     if pk is not None:
                         row[f"{name}_device_peak_MB"] = pk
-                    if name == "grad":
-                        g = out[1]
-                        row["grad_finite"] = bool(all(bool(jnp.all(jnp.isfinite(x)))
-                                                      for x in jax.tree_util.tree_leaves(g)))
+                    if name == "forward":
+                        row["forward_loss"] = float(out)
+                        forward_done[physics] = {k: v for k, v in row.items() if k.startswith("forward_")}
+                    else:
+                        leaves = [np.asarray(x, float).ravel() for x in jax.tree_util.tree_leaves(out[1])]
+                        gvec = np.concatenate(leaves)
+                        row["loss"] = float(out[0])
+                        row["grad_finite"] = bool(np.all(np.isfinite(gvec)))
+                        row["grad_norm"] = float(np.linalg.norm(gvec))
+                        if base is None:
+                            base = (row["loss"], gvec)
+                        row["loss_rel_diff"] = abs(row["loss"] - base[0]) / max(abs(base[0]), 1e-30)
+                        row["grad_rel_diff"] = float(np.max(np.abs(gvec - base[1])) / max(np.max(np.abs(base[1])),
+                                                                                             1e-30))
                 row["grad_over_forward"] = row["grad_s"] / row["forward_s"]
                 row["goal<4x"] = "yes" if row["grad_over_forward"] < GOAL_RATIO else "no"
                 row["env_steps_per_s_forward"] = B * T / row["forward_s"]
@@ -125,9 +191,10 @@ def main():
                 bc.write_json(a.out, "gradients_partial", dict(machine=info, rows=rows, partial=True), quiet=True)
     title = (f"one tuning iteration vs forward rollout, {a.robot} Reach, solver {a.iterations}/{a.ls_iterations} "
              f"iterations, {info['device_kind']} ({info['backend']})")
-    print(bc.table(rows, ["batch", "horizon", "checkpoint", "forward_s", "grad_s", "grad_over_forward", "goal<4x",
-                          "forward_temp_MB", "grad_temp_MB", "grad_device_peak_MB", "forward_compile_s",
-                          "grad_compile_s", "grad_finite"], title))
+    print(bc.table(rows, ["batch", "horizon", "checkpoint", "solver_grad", "physics", "forward_s", "grad_s",
+                          "grad_over_forward", "goal<4x", "forward_temp_MB", "grad_temp_MB", "grad_device_peak_MB",
+                          "forward_compile_s", "grad_compile_s", "forward_kernels", "grad_kernels", "loss_rel_diff",
+                          "grad_rel_diff", "grad_finite"], title))
     bc.write_json(a.out, "gradients", dict(machine=info, robot=a.robot, goal_ratio=GOAL_RATIO, rows=rows,
                                            iterations=a.iterations, ls_iterations=a.ls_iterations))
 

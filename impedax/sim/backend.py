@@ -135,8 +135,9 @@ class Backend(Protocol):
     def compile(self, fn: Callable, *args) -> Tuple[Callable, float]:
         """``fn`` compiled ahead of time for ``args`` and the seconds it took (0.0 where nothing compiles)."""
 
-    def checkpoint(self, fn: Callable) -> Callable:
-        """``fn`` rematerialised in reverse mode (``jax.checkpoint``; ``fn`` itself where there is none)."""
+    def checkpoint(self, fn: Callable, policy=None) -> Callable:
+        """``fn`` rematerialised in reverse mode (``jax.checkpoint`` with the remat ``policy``; ``fn`` itself
+        where there is none)."""
 
     def truncate(self, state, k, every: Optional[int]):
         """Truncated BPTT: ``state`` with its gradient history cut when ``k % every == 0``."""

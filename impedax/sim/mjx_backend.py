@@ -39,6 +39,13 @@ class MJXBackend:
 
     name = "mjx"
     traceable = True
+    #: How reverse mode treats the constraint solver (set before the env's first compile):
+    #: ``"full"`` differentiates ``mjx.solve`` (warm start, Hessian factor, line search);
+    #: ``"straight_through"`` keeps its value but differentiates only the unconstrained ``qacc_smooth``
+    #: (the solver's correction ``qacc - qacc_smooth`` is held constant): the solver drops out of the
+    #: reverse pass; the gradient is exact where no constraint force acts and ignores the constraint
+    #: forces' dependence on the parameters elsewhere (frictionloss, active limits, contacts).
+    solver_grad = "full"
 
     def __init__(self, layout: Layout, impl: str = "jax"):
         self.layout, self.impl = layout, impl
@@ -97,7 +104,7 @@ class MJXBackend:
         dx = dx.replace(ctrl=ctrl, xfrc_applied=dx.xfrc_applied.at[L.flange_bodies].set(w))
         dx = mjx.fwd_actuation(mxi, dx)
         dx = mjx.fwd_acceleration(mxi, dx)
-        dx = dx.replace(qacc=dx.qacc_smooth) if dx._impl.efc_J.size == 0 else mjx.solve(mxi, dx)
+        dx = dx.replace(qacc=dx.qacc_smooth) if dx._impl.efc_J.size == 0 else self._solve(mxi, dx)
         integ = mxi.opt.integrator
         if integ == mujoco.mjtIntegrator.mjINT_EULER:
             dx = mjx.euler(mxi, dx)
@@ -110,6 +117,23 @@ class MJXBackend:
         for _ in range(L.substeps - 1):
             dx = mjx.step(mxi, dx)
         return dx, self._contact_force_one(dx)
+
+    def _solve(self, mxi, dx):
+        """``mjx.solve`` with the reverse-mode treatment :attr:`solver_grad`; its outputs are tagged
+        ``"mjx_solver"`` for remat policies (``jax.checkpoint_policies.save_only_these_names``)."""
+        from jax.ad_checkpoint import checkpoint_name
+
+        mjx = mjx_module()
+        if self.solver_grad == "full":
+            sol = mjx.solve(mxi, dx)
+            qacc = sol.qacc
+        elif self.solver_grad == "straight_through":
+            sol = mjx.solve(mxi, jax.lax.stop_gradient(dx))
+            qacc = dx.qacc_smooth + (sol.qacc - jax.lax.stop_gradient(dx.qacc_smooth))
+        else:
+            raise ValueError(f"solver_grad must be 'full' or 'straight_through', got {self.solver_grad!r}")
+        qacc, qfrc, efc = checkpoint_name((qacc, sol.qfrc_constraint, sol._impl.efc_force), "mjx_solver")
+        return dx.replace(qacc=qacc, qfrc_constraint=qfrc, _impl=dx._impl.replace(efc_force=efc))
 
     def step(self, physics, model, control, inputs):
         dx = jax.vmap(self._sense)(physics, model)
@@ -154,8 +178,8 @@ class MJXBackend:
         compiled = jax.jit(fn).lower(*args).compile()
         return compiled, time.perf_counter() - t0
 
-    def checkpoint(self, fn):
-        return jax.checkpoint(fn)
+    def checkpoint(self, fn, policy=None):
+        return jax.checkpoint(fn, policy=policy)
 
     def truncate(self, state, k, every: Optional[int]):
         if not every:

@@ -17,6 +17,7 @@ import numpy as np
 
 import impedax as ix
 from impedax.sim import metrics as M
+from impedax.sim import remat
 from impedax.sim.env import Env, SimState
 from impedax.sim.metrics import summarize
 from impedax.sim.policies import Gains, impedance_policy
@@ -54,7 +55,9 @@ def _run(env: Env, policy, record: tuple, n_steps: int, truncate: Optional[int],
                            env.config.delta_tau_max, home)
         return (new, acc_), {r: out[r] for r in record}
 
-    one = engine.checkpoint(one)
+    per_step, remat_policy, every = remat.parse(checkpoint)  # not `policy`: that is the control policy
+    if per_step:
+        one = engine.checkpoint(one, remat_policy) if remat_policy is not None else engine.checkpoint(one)
 
     def body(carry, k):
         st, acc_ = carry
@@ -62,7 +65,15 @@ def _run(env: Env, policy, record: tuple, n_steps: int, truncate: Optional[int],
 
     if with_metrics and acc is None:
         acc = M.init(state.time.shape[0], state.time.dtype)
-    (state, acc), traj = engine.loop(body, (state, acc if with_metrics else None), n_steps, progress)
+    carry = (state, acc if with_metrics else None)
+    if every > 1 and engine.traceable:  # blocks of `every` steps, each rematerialised as a whole
+        if n_steps % every:
+            raise ValueError(f"checkpoint='every:{every}' needs n_steps ({n_steps}) to be a multiple of {every}")
+        block = engine.checkpoint(lambda c, kb: jax.lax.scan(body, c, kb * every + jnp.arange(every)))
+        (state, acc), traj = engine.loop(block, carry, n_steps // every, progress)
+        traj = jax.tree_util.tree_map(lambda x: x.reshape((n_steps,) + x.shape[2:]), traj)
+    else:
+        (state, acc), traj = engine.loop(body, carry, n_steps, progress)
     return state, traj, acc
 
 
@@ -94,7 +105,9 @@ def rollout(env: Env, state: SimState, policy=impedance_policy, params=None, n_s
       metrics: also return per-env metrics (:mod:`impedax.sim.metrics`, accumulated on the fly).
       truncate: differentiable backends: ``stop_gradient`` on the carried state every ``truncate`` steps
         (truncated BPTT); no effect on the C engine.
-      checkpoint: differentiable backends: rematerialise each step in reverse mode (``jax.checkpoint``).
+      checkpoint: differentiable backends: rematerialise in reverse mode (``jax.checkpoint``): ``True`` /
+        ``"step"`` each step, ``"dots"`` / ``"solver"`` each step keeping matrix products / the constraint
+        solver's outputs, ``"every:K"`` blocks of K steps (:mod:`impedax.sim.remat`).
       progress: host loops (C engine): a progress bar.
       jit: MJX: jit the rollout (set False when calling from inside your own ``jit``/``grad``).
 
