@@ -135,9 +135,13 @@ class CBackend:
         """``mj_step1`` of every env; the raw kinematics in ``batch.raw`` (also usable after ``mj_forward``)."""
         raw = batch.raw
         jp, jr, M = raw["jacp"], raw["jacr"], raw["mass"]
-        for b, (m, d) in enumerate(zip(batch.models, batch.datas)):
+        for b, (m, d) in enumerate(zip(batch.models, batch.datas)):  # _gather inlined: the hot loop
             mujoco.mj_step1(m, d)
-            self._gather(batch, b, m, d)
+            for i, s in enumerate(batch.sites):
+                mujoco.mj_jacSite(m, d, jp[b, i], jr[b, i], s)
+            mujoco.mj_fullM(m, d, M[b])
+            raw["qpos"][b], raw["qvel"][b], raw["qfrc_bias"][b] = d.qpos, d.qvel, d.qfrc_bias
+            raw["site_xpos"][b], raw["xpos"][b], raw["xmat"][b], raw["xquat"][b] = d.site_xpos, d.xpos, d.xmat, d.xquat
         return raw
 
     @staticmethod
@@ -244,7 +248,7 @@ class CBackend:
     def compile(self, fn, *args):
         return fn, 0.0
 
-    def checkpoint(self, fn):
+    def checkpoint(self, fn, policy=None):
         return fn
 
     def truncate(self, state, k, every: Optional[int]):

@@ -19,7 +19,6 @@ single arm): e.g. ``SimState.controller.stiffness`` is (B, A, 6).
 from __future__ import annotations
 
 import copy
-import dataclasses
 import functools
 from typing import Any, Callable, Optional
 
@@ -35,7 +34,7 @@ from impedax.sim import backend as _backend
 from impedax.sim.backend import flange_xfrc as _flange_xfrc
 from impedax.sim.policies import Gains, Observation, impedance_policy
 from impedax.sim.state import ModelParams, PhysicsState, Randomization, SimState
-from impedax.sim.tasks import HomePose, Hold, JointTrajectory, Task
+from impedax.sim.tasks import HomePose, Hold, Task
 
 Array = Any
 Policy = Callable[[Observation, Any, Any], ix.Command]

@@ -2,12 +2,9 @@
 
 from __future__ import annotations
 
-import jax
 import jax.numpy as jnp
-import numpy as np
 
-from impedax import orientation as ori
-from impedax.sim.tasks.base import HomePose, Reference, Task
+from impedax.sim.tasks.base import Reference, Task
 
 
 class Circle(Task):

@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+from typing import Sequence
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from impedax import orientation as ori
-from impedax.sim.tasks.base import HomePose, Reference, Task
+from impedax.sim.tasks.base import Reference, Task
 
 
 def min_jerk(s):
