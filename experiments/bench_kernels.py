@@ -20,9 +20,9 @@ Cases (float32, batch ``--batch``):
 - ``mjx-step`` (``--mjx``): one closed-loop control step of the Panda Reach env on MJX
   (``impedax.sim.rollout`` with ``n_steps=1``; solver 1 / 4 line-search iterations, contacts off).
 
-``--impl legacy`` runs the same cases with the projectors of commit 922ba4b (``J @ J.T`` and matrix-vector
-``dot`` s around the unrolled Cholesky, autodiff through the factorization), patched into
-``impedax.nullspace`` for the run: before/after side by side. ``--time`` also times each case in a
+``--impl legacy`` runs the same cases with the linear algebra of commit 922ba4b (``J @ J.T`` and matrix-vector
+``dot`` s around the unrolled Cholesky, autodiff through the factorization; the controller's ``jac @ dq``),
+patched into ``impedax.nullspace`` and ``impedax.controller`` for the run: before/after side by side. ``--time`` also times each case in a
 ``lax.scan`` of ``--steps`` steps (us per step; meaningful on a GPU).
 
     python experiments/bench_kernels.py --out results/kernels
@@ -172,26 +172,45 @@ def _legacy_project_exact_cholesky(jacobian, tau0, rcond):
     return tau0 - jacobian.T @ _legacy_cholesky_solve(a, jacobian @ tau0)
 
 
+class _LegacyLinalg:
+    """The controller's matrix-vector products as in 922ba4b (``jac @ dq``, ``jac.T @ force``)."""
+
+    @staticmethod
+    def matvec(a, x):
+        return a @ x
+
+    @staticmethod
+    def rmatvec(a, y):
+        return a.T @ y
+
+
 class use_impl:
-    """Context manager: ``"legacy"`` patches the 922ba4b projectors into ``impedax.nullspace``."""
+    """Context manager: ``"legacy"`` patches the 922ba4b projectors into ``impedax.nullspace`` and the
+    922ba4b matrix-vector products into ``impedax.controller``."""
 
     def __init__(self, impl: str):
         self.impl = impl
 
     def __enter__(self):
+        from impedax import controller as ctl
         from impedax import nullspace as ns
 
-        self.saved = (ns.project_damped, ns.project_exact_cholesky)
+        self.saved = (ns.project_damped, ns.project_exact_cholesky, getattr(ctl, "la", None))
         if self.impl == "legacy":
             ns.project_damped, ns.project_exact_cholesky = _legacy_project_damped, _legacy_project_exact_cholesky
+            if hasattr(ctl, "la"):
+                ctl.la = _LegacyLinalg
         elif self.impl != "current":
             raise ValueError(f"unknown impl {self.impl!r}")
         return self
 
     def __exit__(self, *exc):
+        from impedax import controller as ctl
         from impedax import nullspace as ns
 
-        ns.project_damped, ns.project_exact_cholesky = self.saved
+        ns.project_damped, ns.project_exact_cholesky, la = self.saved
+        if la is not None:
+            ctl.la = la
         return False
 
 

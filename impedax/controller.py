@@ -20,6 +20,7 @@ import jax.numpy as jnp
 
 from impedax import faults
 from impedax import filters as flt
+from impedax import linalg as la
 from impedax import nullspace as ns
 from impedax import orientation as ori
 from impedax.config import ControllerConfig
@@ -141,28 +142,33 @@ def _step_single(config: ControllerConfig, state: ControllerState, m: Measuremen
                  filters: Optional[FilterParams]):
     # fault flags per input group, and finite stand-ins for invalid entries before any arithmetic on them
     # (the "double where": no NaN reaches the derivatives of the branch not taken; see impedax.faults)
-    f_cmd, command = faults.sanitize(command)
-    f_filt, filters = faults.sanitize_filters(filters)
-    f_cmd = f_cmd | f_filt
+    # state: each invalid entry restarts at init's value (init from the command with its invalid entries zeroed)
+    f_state, state = faults.sanitize(state, fallback=_initial_state(config, faults.sanitize(command)[1]))
+    # command: each invalid entry holds the state's current value (its filter does not move), elementwise
+    f_cmd, command = faults.hold_command(command, state, damping_rule)
     f_meas, m = faults.sanitize_measurement(config, m)
-    f_state, state = faults.sanitize(state, fallback=_initial_state(config, command))
-    # the filters move only when both the command and the measurement are valid
     filtered = saturate_gains(config, filter_targets(config, state, command, filters))
-    state = faults.select(f_cmd | f_meas, state, filtered)
+    # the filters do not move while the measurement (or a traced filter parameter) is invalid
+    freeze = f_meas
+    if filters is not None:
+        f_filt, filters = faults.sanitize_filters(filters)
+        filtered = saturate_gains(config, filter_targets(config, state, command, filters))
+        f_cmd, freeze = f_cmd | f_filt, freeze | f_filt
+    state = faults.select(freeze, state, filtered)
 
     jac = m.jacobian
     err = pose_error(m, state)
-    twist = jac @ m.dq
+    twist = la.matvec(jac, m.dq)  # no dot: one fused kernel instead of a library call per product
     ee_rot = ori.to_matrix(m.orientation) if "end_effector" in (config.stiffness_frame, config.wrench_frame) else None
     if config.stiffness_frame == "end_effector":
         force = -_in_frame(ee_rot, state.stiffness, err) - _in_frame(ee_rot, state.damping, twist)
     else:
         force = -state.stiffness * err - state.damping * twist
-    tau_task = jac.T @ force
+    tau_task = la.rmatvec(jac, force)
     wrench = state.wrench
     if config.wrench_frame == "end_effector":
         wrench = jnp.concatenate([ee_rot @ wrench[:3], ee_rot @ wrench[3:]])
-    tau_wrench = jac.T @ wrench
+    tau_wrench = la.rmatvec(jac, wrench)
     tau0 = state.nullspace_stiffness * (state.nullspace_q - m.q) - state.nullspace_damping * m.dq
     tau_ns = ns.project(config.nullspace, jac, tau0, damping=config.pinv_damping, rcond=config.rcond,
                         exact_solver=config.exact_solver,

@@ -10,13 +10,12 @@ import pytest
 
 from experiments import bench_kernels as bk
 
-# case: {count: ceiling}; measured (jax 0.10.2 CPU, batch 64): projector 24 kernels / 0 library calls, step 68 / 3
-# (the 3: controller.py's own matrix-vector products), reverse pass of the projector 34-35 / 0
-# (922ba4b's projectors: 23-24 / 3, 66-67 / 6, 94-123 / 7)
+# case: {count: ceiling}; measured (jax 0.10.2 CPU, batch 64): projector 24 kernels / 0 library calls, step 66 / 0,
+# reverse pass of the projector 34-35 / 0 (922ba4b's linear algebra: 23-24 / 3, 66-67 / 6, 94-123 / 7)
 CEILINGS = {
     "projector-damped": dict(kernels=27, library_calls=0, while_loops=0, other_unfused=0),
     "projector-exact-cholesky": dict(kernels=27, library_calls=0, while_loops=0, other_unfused=0),
-    "step-exact-cholesky": dict(kernels=76, library_calls=3, while_loops=0, other_unfused=2),
+    "step-exact-cholesky": dict(kernels=74, library_calls=0, while_loops=0, other_unfused=2),
     "grad-projector-exact-cholesky": dict(kernels=40, library_calls=0, while_loops=0, other_unfused=0),
 }
 
