@@ -147,13 +147,12 @@ def _step_single(config: ControllerConfig, state: ControllerState, m: Measuremen
     # command: each invalid entry holds the state's current value (its filter does not move), elementwise
     f_cmd, command = faults.hold_command(command, state, damping_rule)
     f_meas, m = faults.sanitize_measurement(config, m)
-    filtered = saturate_gains(config, filter_targets(config, state, command, filters))
     # the filters do not move while the measurement (or a traced filter parameter) is invalid
     freeze = f_meas
     if filters is not None:
         f_filt, filters = faults.sanitize_filters(filters)
-        filtered = saturate_gains(config, filter_targets(config, state, command, filters))
         f_cmd, freeze = f_cmd | f_filt, freeze | f_filt
+    filtered = saturate_gains(config, filter_targets(config, state, command, filters))
     state = faults.select(freeze, state, filtered)
 
     jac = m.jacobian

@@ -13,8 +13,11 @@ torque is NaN too. The rule of impedax, per input group (one flag each, in :clas
   bias compensation is still added where the bias is finite (a non-finite bias entry counts as 0: the arm
   is not dropped because one sensor failed), and the filtered targets do not move (the controller resumes
   where it stopped).
-- command fault (a non-finite field, a negative gain, a zero quaternion, or non-finite / out-of-range traced
-  filter parameters): the last valid targets are kept (the filters do not move) and control goes on.
+- command fault (a non-finite entry, a negative gain, a zero quaternion): each invalid entry keeps the last
+  valid target (the state's current value: its filter does not move; a bad damping factor or stiffness
+  holds that damping entry; a bad quaternion holds the whole orientation), the valid entries go on, and so
+  does control. Elementwise, so no reduction sits on the torque path. A traced filter parameter outside
+  (0, 1] or NaN is a command fault too; then no filter moves.
 - state fault (a state passed in with a non-finite value or a negative gain; ``step`` itself never stores
   one): each such entry restarts at the value :func:`impedax.init` gives it from the command (the rate
   limiter's memory at 0) and the step goes on.
@@ -30,8 +33,10 @@ its result; so no NaN or inf reaches the derivative of the branch that is not ta
 contributes zero gradient instead of NaN), and on the nominal path the derivatives are exactly the law's.
 Only inside a numeric fault can a derivative be non-finite.
 
-Cost: the sanitisation is elementwise and fuses into the law; each group's flag is one reduction over the
-group's concatenated entries (measured on the 2-core CPU: see ``docs/GUIDE.md``, "Bad input and faults").
+Cost: the sanitisation is elementwise and fuses into the law; on the torque path only the measurement's
+flag (one reduction over its concatenated entries) and the torque's finiteness are reductions; the other
+flags feed only ``StepInfo`` (XLA drops them when the info is unused). Measured: ``docs/GUIDE.md``, "Bad input
+and faults".
 """
 
 from __future__ import annotations
@@ -98,6 +103,47 @@ def sanitize_measurement(config, m):
         fb = jax.tree_util.tree_map(lambda x: 0.0, m).replace(
             mass_matrix=jnp.eye(m.mass_matrix.shape[-1], dtype=m.mass_matrix.dtype))
     return sanitize(m, measurement_names(config), fb)
+
+
+def hold_command(command, state, damping_rule):
+    """``(bad, safe)`` for a command, elementwise: each invalid entry takes the state's current value of that
+    target, so its filter does not move (``lowpass(x, x, a) == x``) while the valid entries go on.
+
+    Invalid: non-finite, a negative gain, or (the whole orientation) a quaternion of norm^2 <= 1e-12. A damping
+    factor, or the stiffness it multiplies, being invalid holds that damping entry (the safe command carries
+    explicit damping). No reduction is needed on the torque path: ``bad`` only feeds ``StepInfo``.
+    """
+    parts, safe = [], {}
+    ok = {}
+    for f in schema.fields(type(command)):
+        x = getattr(command, f.name)
+        if x is None:
+            continue
+        o = jnp.isfinite(x)
+        if f.non_negative:
+            o = o & (x >= 0)
+        if f.quaternion:  # one reduction: |q|^2 is non-finite if any entry is, and must exceed the floor
+            n2 = jnp.sum(x * x, axis=-1, keepdims=True)
+            o = jnp.isfinite(n2) & (n2 > QUAT_MIN_NORM2)
+        ok[f.name] = o
+        parts.append(~o)
+    hold = {"position": state.position, "orientation": state.orientation, "stiffness": state.stiffness,
+            "nullspace_stiffness": state.nullspace_stiffness, "nullspace_q": state.nullspace_q, "wrench": state.wrench,
+            "damping": state.damping, "nullspace_damping": state.nullspace_damping}
+    for name, cur in hold.items():
+        x = getattr(command, name)
+        if x is not None:
+            safe[name] = jnp.where(ok[name], x, jnp.asarray(cur, x.dtype))
+    if command.damping is None:  # factor rule on the safe stiffness; held where the factor or K is invalid
+        okd = ok["stiffness"] & ok["damping_factors"]
+        zeta = jnp.where(okd, command.damping_factors, 0.0)
+        safe["damping"] = jnp.where(okd, damping_rule(safe["stiffness"], zeta), state.damping)
+    if command.nullspace_damping is None:
+        okd = ok["nullspace_stiffness"] & ok["nullspace_damping_factor"]
+        zeta = jnp.where(okd, command.nullspace_damping_factor, 0.0)
+        safe["nullspace_damping"] = jnp.where(okd, damping_rule(safe["nullspace_stiffness"], zeta),
+                                              state.nullspace_damping)
+    return _any(parts), command.replace(**safe)
 
 
 def sanitize_filters(filters):

@@ -282,26 +282,55 @@ def _set(x, index, value):
     return x.at[index].set(value) if index != () else jnp.asarray(value, x.dtype)
 
 
-def _hold_command(state):
-    """A command whose targets are the state's (explicit damping): what the law must use on a command fault."""
-    return ix.Command(position=state.position, orientation=state.orientation, stiffness=state.stiffness,
-                      nullspace_stiffness=state.nullspace_stiffness, damping_factors=jnp.ones(6),
-                      nullspace_damping_factor=jnp.asarray(1.0), nullspace_q=state.nullspace_q, wrench=state.wrench,
-                      damping=state.damping, nullspace_damping=state.nullspace_damping)
+_HELD = {"position": "position", "orientation": "orientation", "stiffness": "stiffness",
+         "nullspace_stiffness": "nullspace_stiffness", "nullspace_q": "nullspace_q", "wrench": "wrench"}
+
+
+def _expected_command(state, field, index):
+    """An independent valid command: the bad entry replaced by the state's current value of that target (the whole
+    quaternion for the orientation); an invalid damping factor holds that damping entry (explicit damping)."""
+    c = C0
+    d = np.array(ix.damping_rule(C0.stiffness, C0.damping_factors))
+    d_ns = np.array(ix.damping_rule(C0.nullspace_stiffness, C0.nullspace_damping_factor))
+    if field in _HELD:
+        cur = np.asarray(getattr(state, _HELD[field]))
+        x = np.array(getattr(C0, field))
+        if field == "orientation" or x.ndim == 0:
+            x = cur
+        else:
+            x[index] = cur[index]
+        c = c.replace(**{field: jnp.asarray(x)})
+        if field == "stiffness":
+            d[index] = np.asarray(state.damping)[index]
+        if field == "nullspace_stiffness":
+            d_ns = np.asarray(state.nullspace_damping)
+    if field == "damping_factors":
+        d[index] = np.asarray(state.damping)[index]
+    if field == "nullspace_damping_factor":
+        d_ns = np.asarray(state.nullspace_damping)
+    return c.replace(damping=jnp.asarray(d), nullspace_damping=jnp.asarray(d_ns))
 
 
 @pytest.mark.parametrize("field,index,value", CMD_FAULTS, ids=[f"{f}-{v}" for f, _, v in CMD_FAULTS])
-def test_command_fault_keeps_last_targets_and_goes_on(warm_state, field, index, value):
+def test_command_fault_holds_the_bad_targets_and_goes_on(warm_state, field, index, value):
     bad = C0.replace(**{field: _set(getattr(C0, field), index, value)})
     tau, s, info = STEP(CFG, warm_state, M0, bad)
     assert bool(info.command_fault) and bool(info.fault) and not bool(info.measurement_fault)
     assert _finite_tree(s) and _finite_tree(info)
-    for k in ("position", "orientation", "stiffness", "damping", "nullspace_stiffness", "nullspace_q", "wrench"):
-        np.testing.assert_array_equal(np.asarray(getattr(s, k)), np.asarray(getattr(warm_state, k)), err_msg=k)
-    # the torque is the control law's on the held targets (an independent command built from the state)
-    tau_hold, _, info_hold = STEP(CFG, warm_state, M0, _hold_command(warm_state))
-    assert not bool(info_hold.fault)
-    np.testing.assert_allclose(np.asarray(tau), np.asarray(tau_hold), rtol=1e-10, atol=1e-10)
+    # the same step with an independent valid command holding exactly the bad entries
+    tau_ref, s_ref, info_ref = STEP(CFG, warm_state, M0, _expected_command(warm_state, field, index))
+    assert not bool(info_ref.fault)
+    np.testing.assert_allclose(np.asarray(tau), np.asarray(tau_ref), rtol=1e-10, atol=1e-10)
+    for k in ("position", "orientation", "stiffness", "damping", "nullspace_stiffness", "nullspace_damping",
+              "nullspace_q", "wrench"):
+        np.testing.assert_allclose(np.asarray(getattr(s, k)), np.asarray(getattr(s_ref, k)), rtol=1e-12,
+                                   atol=1e-12, err_msg=k)
+    # and the held entry really did not move
+    if field in _HELD:
+        held = np.asarray(getattr(s, _HELD[field])).reshape(-1)
+        was = np.asarray(getattr(warm_state, _HELD[field])).reshape(-1)
+        idx = slice(None) if field == "orientation" or np.ndim(getattr(C0, field)) == 0 else index
+        np.testing.assert_allclose(held[idx], was[idx], rtol=1e-12, atol=1e-12)
 
 
 @pytest.mark.parametrize("field,value", [("tau", np.inf), ("position", np.nan), ("orientation", np.nan),
@@ -451,7 +480,7 @@ def test_realtime_unvalidated_command_vector_with_nan_is_a_command_fault(rc):
     rc.set_command_vector(vec)
     tau = _rstep(rc)
     assert rc.faults["command_fault"] and np.all(np.isfinite(tau))
-    np.testing.assert_array_equal(rc.state.stiffness, before.stiffness)
+    np.testing.assert_array_equal(rc.state.stiffness, before.stiffness)  # all NaN: every entry held
     rc.set_command(C0)
     _rstep(rc)
     assert rc.ok
