@@ -1,30 +1,35 @@
-"""Gradient-based gain tuning (optax Adam through differentiable MJX rollouts) vs black-box tuning.
+"""Where gradients win and where not: gradient-based tuning through MJX rollouts vs black-box search.
 
-Every method tunes the same parameters on the same objective (the same fixed batch of randomized envs, the
-same horizon and loss) with the same budget of simulated env-steps, in one run on one machine:
+Every method runs behind the one driver of ``impedax.tuning`` (:func:`impedax.tuning.run`: budget in
+env-steps, time limit, validation every iteration, per-iteration env-steps and wall-clock) on the same task,
+parameterisation and horizon, and is scored on ONE common test set (``--test-envs`` randomized envs from a
+fixed seed, never used for training or selection); the answer of each method is its best on a validation
+batch (``--val-envs``, another fixed seed).
 
-- ``adam``: optax Adam on ``d loss / d theta`` by reverse mode through the MJX rollout; one step costs the
-  B x T env-steps of its forward rollout (the backward pass shows up in the wall-clock, not the env-steps);
-- ``cmaes``: evosax CMA-ES, a population of P candidates per generation, evaluated in one batched rollout
-  of P x B envs (P x B x T env-steps per generation);
-- ``bo``: Bayesian optimisation (``bayesian-optimization``), sequential, one candidate (B x T env-steps) per
-  evaluation, in a box of the unconstrained parameters;
-- ``random``: uniform random search in the same box, P candidates per batched rollout;
-- ``default``: the hand-set gains (the floor), evaluated once.
+Methods (``--methods``):
 
-Tasks: ``panda_track`` / ``iiwa_track`` (free space: a random target step plus a moving circular reference,
-randomized payloads, joint damping/friction and initial configurations) and ``panda_wipe`` (the arm on
-the table, pressing a commanded normal force while wiping along a line; force tracking).
+- ``default``: the hand-set start (no tuning), the floor;
+- ``adam``: stochastic gradients: each iteration draws ``--grad-envs`` fresh randomized envs (new key) and
+  takes an optax Adam step with a cosine learning-rate schedule (``--lr`` down to ``--lr / 10``); one
+  iteration costs grad-envs x T env-steps (the backward pass costs wall-clock, not env-steps);
+- ``many``: ``--learners`` K Adam learners in one compiled iteration (vmap), learning rates ``--lr`` x
+  geometric factors 1/4..4, each on its own fresh envs; the answer is the best of K on validation;
+- ``cmaes`` (full covariance, skipped above 100 parameters), ``sep_cmaes`` (diagonal, any dimension),
+  ``random`` (uniform in the box), ``bo`` (Gaussian process, sequential; skipped above 50 parameters): P
+  candidates per generation on ``--n-envs`` fresh envs.
 
-Outputs in ``--out``: ``results.json`` (everything), ``table.md`` (the summary table), ``curves_<task>.png``
-(best-so-far training loss vs env-steps and vs wall-clock), ``<task>/<method>_gains.json`` (loadable with
-``impedax.tuning.load_gains``). The tuned gains are also scored on held-out envs (a different seed).
+Budgets: gradient methods get ``--budget-env-steps`` (``many``: K times it); black-box methods
+``--bb-factor`` (>= 10) times as many; every method is also capped at ``--method-time-s`` of wall-clock
+(compile and validation excluded, compile times reported apart). Equal-budget comparisons are read from the
+runs themselves: each black-box method's best answer within the gradient method's env-steps and within its
+wall-clock (``at_grad_env_steps``, ``at_grad_wall``), both scored on the test set.
 
-GPU (the intended run, ~10 min on one H100 with the defaults)::
+``results.json``: ``tasks -> methods -> {final_loss (best validation loss), env_steps, wall_s,
+steps_to_target, wall_to_target, heldout: {loss (test set), n_envs}, test_loss, ...}``, the target being the
+best black-box validation loss; curves (validation loss vs env-steps and wall-clock) and
+``curves_<task>.png``, ``<task>/<method>_params.json`` (``impedax.tuning.load_policy``).
 
-    python experiments/tune_gains.py --out out/tune
-
-CPU smoke test (tiny sizes, one task)::
+Parts (one command each, GPU): see ``experiments/README_tuning.md``. CPU check of the pipeline::
 
     python experiments/tune_gains.py --quick --out /tmp/tune_quick
 """
@@ -34,307 +39,121 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _tune_tasks import PARAMS, TASKS, build_env, parameterise  # noqa: E402
+
+METHODS = ("default", "adam", "many", "cmaes", "sep_cmaes", "random", "bo")
+BLACKBOX = ("cmaes", "sep_cmaes", "random", "bo")
+
 
 def parse(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--backend", default="mjx", choices=["mjx"],
-                   help="physics backend (MJX: the only differentiable one; all methods use the same)")
+    p.add_argument("--backend", default="mjx", choices=["mjx"], help="physics backend (MJX: differentiable)")
     p.add_argument("--tasks", default="panda_track,iiwa_track,panda_wipe")
-    p.add_argument("--methods", default="default,adam,cmaes,bo,random")
-    p.add_argument("--n-envs", type=int, default=256, help="training envs B (the same for every method)")
+    p.add_argument("--params", default="gains", choices=PARAMS, help="parameterisation")
+    p.add_argument("--knots", type=int, default=16, help="knots of the schedule parameterisation")
+    p.add_argument("--methods", default=",".join(METHODS))
+    p.add_argument("--n-envs", type=int, default=256, help="envs per black-box evaluation (and per validation)")
+    p.add_argument("--grad-envs", type=int, default=32, help="fresh envs per gradient step")
+    p.add_argument("--val-envs", type=int, default=None, help="validation envs (default --n-envs)")
+    p.add_argument("--test-envs", type=int, default=1024, help="the common test set (multiple of --n-envs)")
     p.add_argument("--horizon", type=int, default=300, help="control steps T per rollout (1 kHz)")
     p.add_argument("--budget-env-steps", type=float, default=None,
-                   help="env-steps per method and task (default: 128 x B x T)")
-    p.add_argument("--popsize", type=int, default=16, help="CMA-ES / random-search candidates per batch")
-    p.add_argument("--bo-max-evals", type=int, default=64,
-                   help="cap on BO evaluations (its Gaussian-process cost grows with every point)")
-    p.add_argument("--method-time-s", type=float, default=45.0,
-                   help="wall-clock cap per method and task (compile excluded); 0: none")
-    p.add_argument("--lr", type=float, default=0.1, help="Adam learning rate (unconstrained parameters)")
+                   help="env-steps of a gradient method (default 100 x grad-envs x T)")
+    p.add_argument("--bb-factor", type=float, default=10.0, help="black-box budget / gradient budget")
+    p.add_argument("--popsize", type=int, default=16, help="candidates per black-box generation")
+    p.add_argument("--learners", type=int, default=8, help="K learners of 'many'")
+    p.add_argument("--sigma", type=float, default=1.0, help="initial ES step [unconstrained units]")
+    p.add_argument("--box", type=float, default=6.0, help="random search / BO box [-box, box] per coordinate")
+    p.add_argument("--bo-max-evals", type=int, default=64, help="cap on BO evaluations (GP cost grows)")
+    p.add_argument("--method-time-s", type=float, default=45.0, help="wall-clock cap per method (0: none)")
+    p.add_argument("--lr", type=float, default=0.2, help="Adam learning rate (unconstrained parameters)")
     p.add_argument("--truncate", type=int, default=100, help="truncated backprop window [steps] (0: off)")
-    p.add_argument("--heldout-batches", type=int, default=2, help="held-out batches of B envs per task")
-    p.add_argument("--share-compile", action="store_true",
-                   help="BO evaluates through the population program (one compile less; its wall-clock then "
-                        "includes P-1 padded candidates); on by default with --quick")
+    p.add_argument("--no-checkpoint", action="store_true", help="no per-step rematerialisation")
+    p.add_argument("--remat", default=None,
+                   help="checkpoint option of impedax.sim.rollout for the gradient ('step', 'dots', 'solver', 'every:K')")
+    p.add_argument("--solver-grad", default="full", choices=("full", "straight_through"),
+                   help="MJX constraint solver in reverse mode (MJXBackend.solver_grad)")
+    p.add_argument("--soft-contact", type=float, default=0.0,
+                   help="wipe: solref time constant [s] of the pad in the differentiated model only (0: off)")
+    p.add_argument("--smooth-force", action="store_true",
+                   help="wipe: the gradient methods differentiate the low-passed force loss (force_smooth)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default="out/tune_gains")
-    p.add_argument("--quick", action="store_true", help="tiny sizes for a CPU smoke test (panda_track only)")
+    p.add_argument("--quick", action="store_true", help="tiny sizes for a CPU check of the pipeline")
+    p.add_argument("--heldout-batches", type=int, default=None, help=argparse.SUPPRESS)  # old flag: ignored
+    p.add_argument("--share-compile", action="store_true", help=argparse.SUPPRESS)  # old flag: always shared now
     a = p.parse_args(argv)
     if a.quick:
-        a.n_envs, a.horizon, a.popsize, a.heldout_batches = 2, 20, 4, 1
+        a.n_envs, a.grad_envs, a.val_envs, a.test_envs, a.horizon = 2, 2, 2, 4, 20
+        a.popsize, a.learners, a.knots, a.bo_max_evals = 4, 2, 4, 6
         if a.budget_env_steps is None:
-            a.budget_env_steps = 8 * a.n_envs * a.horizon
+            a.budget_env_steps = 3 * a.grad_envs * a.horizon
         if a.tasks == p.get_default("tasks"):
             a.tasks = "panda_track"
-        a.truncate = 0  # no truncation / checkpointing in the smoke test: a smaller program to compile
-        a.share_compile = True
-        a.method_time_s = 0.0
+        a.truncate, a.no_checkpoint, a.method_time_s = 0, True, 0.0
+    a.val_envs = a.val_envs or a.n_envs
     if a.budget_env_steps is None:
-        a.budget_env_steps = 128 * a.n_envs * a.horizon
+        a.budget_env_steps = 100 * a.grad_envs * a.horizon
     a.budget_env_steps = int(a.budget_env_steps)
+    if a.test_envs % a.n_envs or a.val_envs != a.n_envs:
+        p.error("--test-envs must be a multiple of --n-envs and --val-envs equal to it (one compiled program)")
     a.tasks = [t for t in a.tasks.split(",") if t]
     a.methods = [m for m in a.methods.split(",") if m]
     bad = [t for t in a.tasks if t not in TASKS] + [m for m in a.methods if m not in METHODS]
     if bad:
-        p.error(f"unknown tasks/methods {bad}; tasks {list(TASKS)}, methods {METHODS}")
+        p.error(f"unknown tasks/methods {bad}; tasks {TASKS}, methods {METHODS}")
     return a
 
 
-TASKS = ("panda_track", "iiwa_track", "panda_wipe")
-METHODS = ("default", "adam", "cmaes", "bo", "random")
-#: black-box search box of each unconstrained coordinate (sigmoid(+-6) covers 0.25 %..99.75 % of a range)
-BOX = 6.0
-
-
-# ------------------------------------------------------------------------------------------ tasks
-
-
-def _track_task_cls():
-    import jax
-    import jax.numpy as jnp
-
-    from impedax import orientation as ori
-    from impedax.sim import Reference, Task
-
-    class TrackTargets(Task):
-        """A random target pose (step from the home pose) plus a circular moving reference around it.
-
-        Position: ``home + offset + r (cos(w t + phi) - cos phi, sin(w t + phi) - sin phi, 0)`` with offset
-        uniform in +-``offset`` [m], r uniform in ``radius`` [m], w = 2 pi / ``period``, random phase phi;
-        orientation: a random rotation of up to ``max_angle`` [rad] from home, fixed.
-        """
-
-        name = "track"
-
-        def __init__(self, offset=(0.08, 0.08, 0.08), max_angle=0.2, radius=(0.02, 0.05), period=1.0):
-            self.offset, self.max_angle = tuple(map(float, offset)), float(max_angle)
-            self.radius, self.period = tuple(map(float, radius)), float(period)
-
-        def init(self, key, home):
-            a = home.q.shape[0]
-            k1, k2, k3, k4, k5 = jax.random.split(key, 5)
-            off = jax.random.uniform(k1, (a, 3), minval=-1.0, maxval=1.0) * jnp.asarray(self.offset)
-            axis = jax.random.normal(k2, (a, 3))
-            axis = axis / jnp.linalg.norm(axis, axis=-1, keepdims=True)
-            angle = jax.random.uniform(k3, (a, 1), minval=0.0, maxval=self.max_angle)
-            dq = jnp.concatenate([jnp.cos(angle / 2), jnp.sin(angle / 2) * axis], -1)
-            r = jax.random.uniform(k4, (a,), minval=self.radius[0], maxval=self.radius[1])
-            phi = jax.random.uniform(k5, (a,), minval=0.0, maxval=2 * jnp.pi)
-            return dict(position=jnp.asarray(home.position) + off,
-                        orientation=ori.multiply(dq, jnp.asarray(home.orientation)), q=jnp.asarray(home.q),
-                        radius=r, phase=phi)
-
-        def reference(self, ts, t):
-            w = 2 * jnp.pi / self.period
-            r, phi = ts["radius"], ts["phase"]
-            d = jnp.stack([r * (jnp.cos(w * t + phi) - jnp.cos(phi)), r * (jnp.sin(w * t + phi) - jnp.sin(phi)),
-                           jnp.zeros_like(r)], -1)
-            a = ts["q"].shape[0]
-            return Reference(ts["position"] + d, ts["orientation"], ts["q"], jnp.zeros((a, 6)), jnp.zeros((a,)))
-
-    return TrackTargets
-
-
-def _controller(robot, quick):
-    """The sim's default controller settings; ``quick``: the reference's damped nullspace projector
-    (no SVD in the program: about half the CPU compile time of the differentiable rollout)."""
-    import impedax as ix
-
-    n = robot.arms[0].n_joints
-    return ix.ControllerConfig(n_joints=n, filter_pose=0.999, filter_stiffness=0.999, filter_nullspace=0.999,
-                               filter_wrench=0.999, nullspace="damped" if quick else "exact", exact_solver="cholesky")
-
-
-def build_task(name, quick):
-    """(env, space, loss, description) of one task."""
-    import jax
-    import jax.numpy as jnp
-
-    from impedax import robots, tuning
-    from impedax.sim import Gains, Randomization, Wipe, impedance_policy, rollout
-    from impedax.sim.env import Env
-    from impedax.sim.tasks import HomePose
-
-    if name in ("panda_track", "iiwa_track"):
-        robot = robots.load("panda" if name == "panda_track" else "iiwa14")
-        env = tuning.make_env(robot, task=_track_task_cls()(), controller=_controller(robot, quick),
-                              randomization=Randomization.robust())
-        space = tuning.gains_space()
-        loss = tuning.tracking_loss()
-        desc = ("free-space tracking: random target step (+-8 cm, <=0.2 rad) + circle (r 2-5 cm, 1 s period); "
-                "payload 0-1.5 kg, joint damping/friction x0.7-1.3, q0 +-0.1 rad")
-        return env, space, loss, desc
-    if name == "panda_wipe":
-        from impedax.sim.tool import wiping_robot
-
-        robot = wiping_robot("panda")  # the table scene with a compliant spherical pad on the flange
-        gains = Gains.wiping()
-        # settle the arm on the table once (C engine, one env, no motion): every env starts in contact there
-        pre = Env(robot, task=Wipe(move_start=1e9), backend="mujoco")
-        st = pre.reset(jax.random.PRNGKey(0), 1)
-        st, traj, _ = rollout(pre, st, impedance_policy, gains, 2500, record=("q", "position", "orientation"),
-                              metrics=False)
-        home = HomePose(q=np.asarray(traj["q"][-1, 0]), position=np.asarray(traj["position"][-1, 0]),
-                        orientation=np.asarray(traj["orientation"][-1, 0]))
-        task = Wipe(normal_force=10.0, speed=0.1, length=0.15, move_start=0.0, score_start=0.1,
-                    surface_z=pre.task.surface_z, start_xy=pre.task.start_xy)
-        env = tuning.make_env(robot, task=task, controller=_controller(robot, quick), randomization=Randomization(
-            payload_mass=(0.0, 1.0), joint_damping_scale=(0.7, 1.3), friction_scale=(0.7, 1.3)))
-        env.home = home  # reset() starts every env from the settled contact configuration
-        space = tuning.Space(gains, Gains(
-            stiffness=tuning.per_element([tuning.LogScale(50.0, 5000.0)] * 2 + [tuning.Softplus(0.0, 500.0)]
-                                         + [tuning.LogScale(5.0, 500.0)] * 3),
-            damping_factors=tuning.Fixed(),  # explicit damping replaces the factors
-            nullspace_stiffness=tuning.Softplus(0.0, 100.0),
-            nullspace_damping_factor=tuning.LogScale(0.05, 4.0),
-            damping=tuning.Softplus(0.0, 500.0)))
-        loss = tuning.wiping_loss()
-        desc = ("wiping on the table: -10 N normal force, 0.1 m/s along y, start in contact; payload 0-1 kg, "
-                "joint damping/friction x0.7-1.3")
-        return env, space, loss, desc
-    raise ValueError(name)
-
-
-# ------------------------------------------------------------------------------------------ methods
-
-
-class Curve:
-    """Best-so-far loss vs env-steps and wall-clock of one method."""
-
-    def __init__(self):
-        self.env_steps, self.wall, self.loss, self.best = [], [], [], []
-        self.best_vec, self.t0 = None, time.perf_counter()
-
-    def add(self, steps, loss, vec):
-        loss = float(loss)
-        b = self.best[-1] if self.best else math.inf
-        if math.isfinite(loss) and loss < b:
-            b, self.best_vec = loss, np.asarray(vec, float)
-        self.env_steps.append(int(steps))
-        self.wall.append(time.perf_counter() - self.t0)
-        self.loss.append(loss)
-        self.best.append(b)
-
-    def to_dict(self):
-        return dict(env_steps=self.env_steps, wall_s=self.wall, loss=self.loss, best=self.best)
-
-
-def run_adam(obj, states, budget, a, x0):
-    import jax
-    import jax.numpy as jnp
+def make_method(name, a, n_iters, d):
     import optax
 
     from impedax import tuning
 
-    sp = obj.space
-    c = Curve()
-    n_iters = budget // (int(states.time.shape[0]) * obj.n_steps)
-    res = tuning.tune(obj, states, optax.adam(a.lr), n_iters=n_iters, theta0=sp.unravel(jnp.asarray(x0)),
-                      clip_norm=1.0, budget_env_steps=budget, progress=True,
-                      time_limit_s=a.method_time_s or None)
-    # rebuild the curve from the history (tune times each step itself, compile excluded)
-    for h in res.history:
-        c.env_steps.append(h["env_steps"])
-        c.wall.append(h["wall_s"])
-        c.loss.append(h["loss"])
-        c.best.append(h["best"])
-    c.best_vec = np.asarray(sp.ravel(res.theta), float)
-    gn = [h["grad_norm"] for h in res.history]
-    return c, dict(iterations=len(res.history), stopped=res.stopped, grad_norm_first=gn[0], grad_norm_last=gn[-1])
+    sched = optax.cosine_decay_schedule(a.lr, max(1, n_iters), alpha=0.1)
+    if name == "adam":
+        return tuning.methods.gradient(optax.adam(sched), name="adam")
+    if name == "many":
+        k = a.learners
+        scales = np.geomspace(0.25, 4.0, k) if k > 1 else np.ones(1)
+        return tuning.methods.many(k, optax.adam(sched), lr_scales=scales, name="many")
+    if name == "cmaes":
+        return None if d > 100 else tuning.blackbox.cmaes(a.popsize, sigma=a.sigma, box=3 * a.box)
+    if name == "sep_cmaes":
+        return tuning.blackbox.sep_cmaes(a.popsize, sigma=a.sigma, box=3 * a.box)
+    if name == "random":
+        return tuning.blackbox.random_search(a.popsize, box=a.box)
+    if name == "bo":
+        return None if d > 50 else tuning.blackbox.bo(box=a.box, pad_to=a.popsize, seed=a.seed)
+    raise ValueError(name)
 
 
-def run_population(obj, states, budget, a, x0, kind):
-    import jax
-    import jax.numpy as jnp
-
-    B, T, P = int(states.time.shape[0]), obj.n_steps, a.popsize
-    per_batch = P * B * T
-    n_batches = budget // per_batch
-    key = jax.random.PRNGKey(a.seed + 17)
-    c = Curve()
-    steps = 0
-    if kind == "cmaes":
-        from evosax.algorithms import CMA_ES
-
-        es = CMA_ES(population_size=P, solution=jnp.zeros(len(x0)))
-        params = es.default_params.replace(std_init=jnp.asarray(1.0))
-        key, k = jax.random.split(key)
-        es_state = es.init(k, jnp.asarray(x0), params)
-        ask, tell = jax.jit(es.ask), jax.jit(es.tell)
-    stopped = "budget"
-    for g in range(n_batches):
-        if a.method_time_s and time.perf_counter() - c.t0 >= a.method_time_s:
-            stopped = "time"
-            break
-        key, k1, k2 = jax.random.split(key, 3)
-        if kind == "cmaes":
-            x, es_state = ask(k1, es_state, params)
-            x = jnp.clip(x, -3 * BOX, 3 * BOX)
-        else:
-            x = jax.random.uniform(k1, (P, len(x0)), minval=-BOX, maxval=BOX)
-        losses, _ = obj.population(x, states)
-        losses = np.asarray(losses)
-        steps += per_batch
-        i = int(np.nanargmin(np.where(np.isfinite(losses), losses, np.inf))) if np.any(np.isfinite(losses)) else 0
-        c.add(steps, losses[i], x[i])
-        if kind == "cmaes":
-            fit = jnp.where(jnp.isfinite(losses), losses, 1e9)
-            es_state, _ = tell(k2, x, fit, es_state, params)
-    return c, dict(batches=len(c.loss), candidates=len(c.loss) * P, stopped=stopped)
-
-
-def run_bo(obj, states, budget, a, x0):
-    import jax.numpy as jnp
-    from bayes_opt import BayesianOptimization
-
-    B, T = int(states.time.shape[0]), obj.n_steps
-    n_evals = min(budget // (B * T), a.bo_max_evals)
-    stopped = "budget" if n_evals == budget // (B * T) else "max_evals"
-    d = len(x0)
-    names = [f"x{i:02d}" for i in range(d)]
-    bo = BayesianOptimization(f=None, pbounds={n: (-BOX, BOX) for n in names}, random_state=a.seed, verbose=0,
-                              allow_duplicate_points=True)
-    c = Curve()
-    steps = 0
-    rng = np.random.default_rng(a.seed)
-    n_init = min(5, max(1, n_evals // 4))
-    for i in range(n_evals):
-        if a.method_time_s and time.perf_counter() - c.t0 >= a.method_time_s:
-            stopped = "time"
-            break
-        if i == 0:
-            x = np.clip(np.asarray(x0, float), -BOX, BOX)  # start from the hand-set gains
-        elif i < n_init:
-            x = rng.uniform(-BOX, BOX, d)
-        else:
-            s = bo.suggest()
-            x = np.asarray([s[n] for n in names])
-        if a.share_compile:
-            xs = np.broadcast_to(x, (a.popsize, d))
-            loss = float(obj.population(jnp.asarray(xs, jnp.result_type(float)), states)[0][0])
-        else:
-            loss = float(obj.value(obj.space.unravel(jnp.asarray(x, jnp.result_type(float))), states)[0])
-        steps += B * T
-        c.add(steps, loss, x)
-        bo.register(dict(zip(names, x)), -loss if math.isfinite(loss) else -1e9)
-    return c, dict(evaluations=len(c.loss), stopped=stopped)
-
-
-# ------------------------------------------------------------------------------------------ experiment
-
-
-def first_reach(curve: dict, target: float):
-    for s, w, b in zip(curve["env_steps"], curve["wall_s"], curve["best"]):
-        if b <= target:
+def first_reach(res, target):
+    for s, w, _, v in res.snapshots:
+        if v <= target:
             return s, w
     return None, None
+
+
+def test_losses(obj, vecs, test_batches, P):
+    """Mean test loss of each flat vector: the population program (P candidates, one chunk of envs)."""
+    import jax.numpy as jnp
+
+    vecs = [np.asarray(v, float) for v in vecs]
+    out = np.zeros(len(vecs))
+    for i in range(0, len(vecs), P):
+        chunk = vecs[i:i + P]
+        pad = np.stack(chunk + [chunk[-1]] * (P - len(chunk)))
+        ls = np.mean([np.asarray(obj.population(jnp.asarray(pad), b)[0], float) for b in test_batches], 0)
+        out[i:i + len(chunk)] = ls[:len(chunk)]
+    return out
 
 
 def run_task(name, a, out: Path):
@@ -344,93 +163,111 @@ def run_task(name, a, out: Path):
     from impedax import tuning
 
     t_task = time.perf_counter()
-    env, space, loss, desc = build_task(name, a.quick)
-    obj = tuning.Objective(env, space, loss, a.horizon, truncate=a.truncate or None, checkpoint=not a.quick)
-    B = a.n_envs
-    states = env.reset(jax.random.PRNGKey(a.seed), B)
-    heldout = [env.reset(jax.random.PRNGKey(a.seed + 1000 + i), B) for i in range(a.heldout_batches)]
+    env, base, loss, desc = build_env(name, a.quick)
+    horizon_s = a.horizon * env.control_dt
+    space, policy = parameterise(a.params, base, horizon_s, a.knots, a.seed)
+    ck = a.remat if a.remat else not a.no_checkpoint
+    obj = tuning.Objective(env, space, loss, a.horizon, policy=policy, truncate=a.truncate or None, checkpoint=ck)
+    grad_obj = obj
+    if name == "panda_wipe" and (a.soft_contact or a.smooth_force):
+        # gradients of a softened model and/or a smoother loss; every score on the nominal model and loss
+        senv = build_env(name, a.quick, soft=dict(solref_time=a.soft_contact))[0] if a.soft_contact else env
+        gloss = tuning.wiping_loss(smooth=True) if a.smooth_force else loss
+        grad_obj = tuning.Objective(senv, space, gloss, a.horizon, policy=policy, truncate=a.truncate or None,
+                                    checkpoint=ck)
+    if a.solver_grad != "full":  # the forward values are unchanged: only the gradient programs differ
+        for o in {id(obj): obj, id(grad_obj): grad_obj}.values():
+            o.env.engine.solver_grad = a.solver_grad
+    d, P = space.size, a.popsize
+    val = env.reset(jax.random.PRNGKey(20_000 + a.seed), a.val_envs)
+    tests = [env.reset(jax.random.PRNGKey(10_000 + i), a.n_envs) for i in range(a.test_envs // a.n_envs)]
     x0 = np.asarray(space.ravel(space.init()), float)
-    print(f"[{name}] {desc}\n  {space.size} parameters, B={B}, T={a.horizon}, budget {a.budget_env_steps:.3g} "
-          f"env-steps/method", flush=True)
+    G = a.budget_env_steps
+    print(f"[{name}/{a.params}] {desc}\n  {d} parameters, T={a.horizon}, grad {a.grad_envs} envs/step, black-box "
+          f"P={P} x {a.n_envs} envs, budgets {G:.3g} (gradient) / {a.bb_factor * G:.3g} (black-box) env-steps, "
+          f"test {a.test_envs} envs", flush=True)
+    t0 = time.perf_counter()
+    obj.compile(val, ("population",), population=P)
+    print(f"  compiled population (P={P}) in {time.perf_counter() - t0:.1f} s", flush=True)
 
-    # compile everything first (excluded from the methods' wall-clock, reported separately)
-    need = set(a.methods)
-    methods = ["population"] if need & {"cmaes", "random", "default"} or a.heldout_batches else []
-    if "bo" in need and not a.share_compile:
-        methods.append("value")
-    if "adam" in need:
-        methods.append("value_and_grad")
-    for m in methods:
-        t0 = time.perf_counter()
-        obj.compile(states, (m,), population=a.popsize)
-        print(f"  compiled {m} in {time.perf_counter() - t0:.1f} s", flush=True)
-
-    results, curves = {}, {}
-    vecs = {}
-    pad = lambda xs: np.stack(list(xs) + [xs[-1]] * (a.popsize - len(xs)))  # noqa: E731
-    if "default" in need:
-        t0 = time.perf_counter()
-        l0, terms0 = obj.population(jnp.asarray(pad([x0])), states)
-        jax.block_until_ready(l0)
-        results["default"] = dict(final_loss=float(l0[0]), env_steps=B * a.horizon, wall_s=time.perf_counter() - t0)
-        vecs["default"] = x0
+    results, runs = {}, {}
+    if "default" in a.methods:
+        results["default"] = dict(final_loss=float(test_losses(obj, [x0], [val], P)[0]), env_steps=0, wall_s=0.0)
+    n_iters = max(1, G // (a.grad_envs * a.horizon))
     for m in a.methods:
         if m == "default":
             continue
+        meth = make_method(m, a, n_iters, d)
+        if meth is None:
+            print(f"  {m}: skipped ({d} parameters)", flush=True)
+            continue
+        grad = m in ("adam", "many")
+        bs = a.grad_envs if grad else a.n_envs
+        prob = tuning.Problem(grad_obj if grad else obj, batch_size=bs, key=jax.random.PRNGKey(a.seed + 1))
+        budget = G * (a.learners if m == "many" else 1) if grad else a.bb_factor * G
         t0 = time.perf_counter()
-        if m == "adam":
-            c, info = run_adam(obj, states, a.budget_env_steps, a, x0)
-        elif m == "bo":
-            c, info = run_bo(obj, states, a.budget_env_steps, a, x0)
+        r = tuning.run(meth, prob, x0, budget_env_steps=budget, time_limit_s=a.method_time_s or None,
+                       max_iters=a.bo_max_evals if m == "bo" else None, validation=val, val_pad=P,
+                       val_objective=obj, key=jax.random.PRNGKey(a.seed + 7))
+        runs[m] = r
+        results[m] = dict(final_loss=r.best_val, env_steps=r.env_steps, wall_s=r.wall_s, stopped=r.stopped,
+                          iterations=len(r.history), compile_s=r.compile_s, eval_s=r.eval_s,
+                          total_s=time.perf_counter() - t0)
+        if m == "many":
+            results[m]["learner_val"] = list(map(float, r.final_val))
+        print(f"  {m:9s} val {r.best_val:.5g} after {r.env_steps:.3g} env-steps, {r.wall_s:.1f} s "
+              f"({len(r.history)} it, {r.stopped}; compile {r.compile_s:.1f} s)", flush=True)
+
+    # targets and equal-budget reads (from the runs' snapshots: the best answer within a budget)
+    bb = [m for m in BLACKBOX if m in runs]
+    target = min((runs[m].best_val for m in bb), default=None)
+    gm = min((m for m in ("adam", "many") if m in runs), key=lambda m: runs[m].best_val, default=None)
+    vecs, labels = [], []
+    for m in ([m for m in ("default",) if m in results] + list(runs)):
+        vecs.append(x0 if m == "default" else runs[m].x)
+        labels.append((m, "final"))
+    for m in bb:
+        for tag, kw in (("at_grad_env_steps", dict(env_steps=runs[gm].env_steps) if gm else None),
+                        ("at_grad_wall", dict(wall_s=runs[gm].wall_s) if gm else None)):
+            snap = runs[m].at(**kw) if kw else None
+            results[m][tag] = None if snap is None else dict(env_steps=snap[0], wall_s=snap[1], val=snap[3])
+            if snap is not None:
+                vecs.append(snap[2])
+                labels.append((m, tag))
+    tl = test_losses(obj, vecs, tests, P)
+    for (m, tag), v in zip(labels, tl):
+        if tag == "final":
+            results[m]["heldout"] = dict(loss=float(v), n_envs=a.test_envs)
+            results[m]["test_loss"] = float(v)
         else:
-            c, info = run_population(obj, states, a.budget_env_steps, a, x0, m)
-        wall = time.perf_counter() - t0
-        curves[m] = c.to_dict()
-        vecs[m] = c.best_vec if c.best_vec is not None else x0
-        results[m] = dict(final_loss=c.best[-1] if c.best else math.nan, env_steps=c.env_steps[-1] if c.env_steps else 0,
-                          wall_s=wall, **info)
-        print(f"  {m:8s} best loss {results[m]['final_loss']:.5g} after {results[m]['env_steps']:.3g} env-steps, "
-              f"{wall:.1f} s", flush=True)
-
-    # target: the best black-box final loss; env-steps / wall-clock of each method to reach it
-    bb = [results[m]["final_loss"] for m in ("cmaes", "bo", "random") if m in results]
-    target = min(bb) if bb else None
-    for m, c in curves.items():
-        s, w = first_reach(c, target) if target is not None else (None, None)
+            results[m][tag]["test_loss"] = float(v)
+    for m, r in runs.items():
+        s, w = first_reach(r, target) if target is not None else (None, None)
         results[m].update(steps_to_target=s, wall_to_target=w)
-    if "adam" in results and target is not None:
-        s_adam = results["adam"]["steps_to_target"]
-        s_bb = [results[m]["steps_to_target"] for m in ("cmaes", "bo", "random") if m in results]
-        s_best_bb = min(x for x in s_bb if x is not None) if any(x is not None for x in s_bb) else None
-        results["adam"]["steps_ratio_best_baseline"] = (s_best_bb / s_adam) if s_adam and s_best_bb else None
-
-    # held-out envs (different seeds): every method's best gains in one batched call per batch
-    order = [m for m in METHODS if m in vecs]
-    for i, h in enumerate(heldout):
-        l, terms = obj.population(jnp.asarray(pad([vecs[m] for m in order])), h)
-        for j, m in enumerate(order):
-            r = results[m].setdefault("heldout", dict(loss=[], terms={}))
-            r["loss"].append(float(l[j]))
-            for k, v in terms.items():
-                r["terms"].setdefault(k, []).append(float(v[j]))
+    if gm and target is not None and results[gm]["steps_to_target"]:
+        s_bb = [results[m]["steps_to_target"] for m in bb if results[m]["steps_to_target"]]
+        results[gm]["steps_ratio_best_baseline"] = min(s_bb) / results[gm]["steps_to_target"] if s_bb else None
     tdir = out / name
     tdir.mkdir(parents=True, exist_ok=True)
-    for m in order:
-        r = results[m]
-        r["heldout"] = dict(loss=float(np.mean(r["heldout"]["loss"])),
-                            terms={k: float(np.mean(v)) for k, v in r["heldout"]["terms"].items()},
-                            n_envs=B * len(heldout))
-        params = space.constrain(space.unravel(jnp.asarray(vecs[m], jnp.result_type(float))))
-        tuning.save_gains(tdir / f"{m}_gains.json", params, meta=dict(task=name, method=m, train_loss=r["final_loss"],
-                                                                       heldout_loss=r["heldout"]["loss"]))
-        r["gains"] = tuning.io.params_to_json(params)
-    plot_curves(name, curves, results.get("default", {}).get("final_loss"), out / f"curves_{name}.png")
-    return dict(description=desc, n_params=space.size, n_envs=B, horizon=a.horizon, budget_env_steps=a.budget_env_steps,
-                popsize=a.popsize, compile_s=dict(obj.compile_s), target_loss=target, methods=results, curves=curves,
+    pol_name = {"gains": None, "schedule": "schedule", "mlp": "mlp"}[a.params]
+    for (m, tag), v in zip(labels, vecs):
+        if tag == "final":
+            tuning.save_gains(tdir / f"{m}_params.json", space.constrain(space.unravel(jnp.asarray(v))), policy=pol_name,
+                              meta=dict(task=name, method=m, params=a.params, test_loss=results[m]["test_loss"]))
+    curves = {m: dict(zip(("env_steps", "wall_s", "best_val"), map(lambda x: x.tolist(), r.curve("best_val"))))
+              for m, r in runs.items()}
+    plot_curves(f"{name} ({a.params}, {d} parameters)", curves, results.get("default", {}).get("final_loss"),
+                out / f"curves_{name}.png")
+    return dict(description=desc, params=a.params, remat=ck, solver_grad=a.solver_grad, soft_contact=a.soft_contact,
+                smooth_force=a.smooth_force, n_params=d, horizon=a.horizon, grad_envs=a.grad_envs,
+                n_envs=a.n_envs, test_envs=a.test_envs, budget_env_steps=G, bb_budget_env_steps=a.bb_factor * G,
+                popsize=P, compile_s={k: float(v) for k, v in {**obj.compile_s, **(
+                    {"soft_" + k: v for k, v in grad_obj.compile_s.items()} if grad_obj is not obj else {})}.items()},
+                target_loss=target, best_gradient_method=gm, methods=results, curves=curves,
                 task_wall_s=time.perf_counter() - t_task)
 
 
-def plot_curves(name, curves, default_loss, path):
+def plot_curves(title, curves, default_loss, path):
     import matplotlib
 
     matplotlib.use("Agg")
@@ -439,33 +276,39 @@ def plot_curves(name, curves, default_loss, path):
 
     fig, axes = plt.subplots(1, 2, figsize=(11, 4))
     for m, c in curves.items():
-        axes[0].plot(c["env_steps"], c["best"], label=m, marker=".")
-        axes[1].plot(c["wall_s"], c["best"], label=m, marker=".")
-    for ax, xl in zip(axes, ("simulated env-steps", "wall-clock [s] (compile excluded)")):
+        ls = "-" if m in ("adam", "many") else "--"
+        axes[0].plot(c["env_steps"], c["best_val"], ls, label=m, marker=".")
+        axes[1].plot(c["wall_s"], c["best_val"], ls, label=m, marker=".")
+    for ax, xl in zip(axes, ("training env-steps", "wall-clock [s] (compile and validation excluded)")):
         if default_loss is not None:
-            ax.axhline(default_loss, color="k", ls="--", lw=1, label="default gains")
+            ax.axhline(default_loss, color="k", ls=":", lw=1, label="default")
         ax.set_xscale("log")
         ax.set_yscale("log")
-        ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())  # decade labels only
+        ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
         ax.set_xlabel(xl)
-        ax.set_ylabel("best training loss")
+        ax.set_ylabel("best validation loss")
         ax.grid(True, which="both", alpha=0.3)
     axes[0].legend()
-    fig.suptitle(f"{name}: best-so-far loss")
+    fig.suptitle(title)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
 
 def table(res) -> str:
-    lines = ["| task | method | final train loss | held-out loss | env-steps used | wall [s] | env-steps to target | "
-             "wall to target [s] |", "|---|---|---|---|---|---|---|---|"]
-    fmt = lambda x, f: "-" if x is None else format(x, f)  # noqa: E731
+    lines = ["| task | params | method | validation loss | test loss | env-steps | wall [s] | env-steps to target | "
+             "wall to target [s] | test loss at the gradient method's env-steps / wall |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    f = lambda x, spec: "-" if x is None else format(x, spec)  # noqa: E731
     for t, r in res["tasks"].items():
         for m, v in r["methods"].items():
-            lines.append(f"| {t} | {m} | {v['final_loss']:.4g} | {v['heldout']['loss']:.4g} | {v['env_steps']:.3g} | "
-                         f"{v['wall_s']:.1f} | {fmt(v.get('steps_to_target'), '.3g')} | "
-                         f"{fmt(v.get('wall_to_target'), '.1f')} |")
+            eq = "-"
+            if "at_grad_env_steps" in v:
+                a_, b_ = v.get("at_grad_env_steps"), v.get("at_grad_wall")
+                eq = f"{f(a_ and a_['test_loss'], '.4g')} / {f(b_ and b_['test_loss'], '.4g')}"
+            lines.append(f"| {t} | {r['params']} | {m} | {f(v['final_loss'], '.4g')} | "
+                         f"{f(v.get('test_loss'), '.4g')} | {v['env_steps']:.3g} | {v['wall_s']:.1f} | "
+                         f"{f(v.get('steps_to_target'), '.3g')} | {f(v.get('wall_to_target'), '.1f')} | {eq} |")
     return "\n".join(lines)
 
 
@@ -475,10 +318,8 @@ def main(argv=None):
     out.mkdir(parents=True, exist_ok=True)
     import jax
 
-    jax.config.update("jax_compilation_cache_dir", str(out / "jax_cache"))
     t0 = time.perf_counter()
-    res = dict(args={k: v for k, v in vars(a).items()}, device=str(jax.devices()[0]),
-               platform=jax.default_backend(), tasks={})
+    res = dict(args=vars(a), device=str(jax.devices()[0]), platform=jax.default_backend(), tasks={})
     for t in a.tasks:
         res["tasks"][t] = run_task(t, a, out)
         (out / "results.json").write_text(json.dumps(res, indent=1, default=float))

@@ -115,7 +115,8 @@ class Objective:
         self.env, self.space, self.loss, self.policy = env, space, loss, policy
         self.n_steps = int(n_steps)
         self.truncate = None if truncate is None else int(truncate)
-        self.checkpoint = bool(checkpoint)
+        # True/False, or a remat option of impedax.sim.rollout ('step', 'dots', 'solver', 'every:K')
+        self.checkpoint = checkpoint if isinstance(checkpoint, str) else bool(checkpoint)
         self.context = dict(context)
         self.compile_s = {}
         self._compiled = {}

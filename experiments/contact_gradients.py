@@ -1,0 +1,199 @@
+"""How good are gradients through contact? The wipe task's reverse-mode gradient vs a smoothed estimate.
+
+For the 14 wiping gains (unconstrained parameters theta, at the hand-set start ``Gains.wiping()``), per
+horizon H (a prefix of one rollout of T = max(H) steps) and truncation window W (``stop_gradient`` on the
+simulation state every W steps):
+
+- ``g_AD(H, W)``: reverse mode through the MJX rollout of the differentiated model (one forward pass and
+  one vectorised backward pass for all H);
+- ``g_S(H)``: the gradient of the randomized-smoothing objective ``E_e L(theta + sigma e)``, e ~ N(0, I),
+  estimated by antithetic central differences over ``--pairs`` perturbation pairs of the *nominal* model
+  (forward rollouts only): ``sum_i (L(theta + sigma e_i) - L(theta - sigma e_i)) e_i / (2 N sigma)``;
+- cosine similarity ``cos(g_AD, g_S)``, and as the noise ceiling of the estimate the cosine between the
+  smoothed estimates of the two halves of the pairs (scaled up to the full estimate:
+  ``c_full = 2 c_half / (1 + c_half)``, the Spearman-Brown step for an average of two halves).
+
+Variants (``--variants``): ``nominal`` (the model and loss that are scored), ``soft`` (the tool pad's contact
+``solref`` time constant ``--soft`` [s] in the differentiated model only), ``smooth`` (the force term on a
+20 ms low-passed force, ``force_smooth``), ``soft_smooth`` (both). The smoothed reference is always the
+nominal model with the nominal loss: a variant's gradient is useful when it points where the scored
+objective goes down.
+
+Writes ``contact_gradients.json`` and ``contact_gradients.png`` (cosine vs horizon per window and variant).
+CPU check::
+
+    python experiments/contact_gradients.py --quick --out /tmp/cg
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _tune_tasks import build_env  # noqa: E402
+
+
+def parse(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--horizons", default="50,100,200,400")
+    p.add_argument("--windows", default="0,25,100", help="truncation windows [steps] (0: full backpropagation)")
+    p.add_argument("--variants", default="nominal,soft,smooth,soft_smooth")
+    p.add_argument("--soft", type=float, default=0.3, help="pad solref time constant [s] of the soft variant")
+    p.add_argument("--n-envs", type=int, default=64, help="envs per rollout (the gradient of their mean loss)")
+    p.add_argument("--pairs", type=int, default=64, help="antithetic perturbation pairs of the smoothed estimate")
+    p.add_argument("--chunk", type=int, default=32, help="perturbed candidates per forward program")
+    p.add_argument("--sigma", type=float, default=0.1, help="smoothing scale [unconstrained units]")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", default="out/contact_gradients")
+    p.add_argument("--quick", action="store_true", help="CPU sizes")
+    a = p.parse_args(argv)
+    if a.quick:
+        a.horizons, a.windows, a.variants, a.n_envs, a.pairs, a.chunk = "10,30", "0,10", "nominal", 1, 8, 16
+    a.horizons = sorted(int(h) for h in a.horizons.split(","))
+    a.windows = [int(w) for w in a.windows.split(",")]
+    a.variants = [v for v in a.variants.split(",") if v]
+    return a
+
+
+def _prefix_losses(env, space, loss, policy, T, horizons, truncate, checkpoint):
+    """``f(vec, state) -> (len(H),)`` losses of the first H steps of one T-step rollout, and its AD version
+    ``g(vec, state) -> (len(H), d)`` (one forward, the backward pass vmapped over the H cotangents)."""
+    import jax
+    import jax.numpy as jnp
+
+    from impedax.sim import rollout
+    from impedax.tuning.losses import LossContext
+
+    tau_max = np.stack([np.asarray(a_.tau_max, float) for a_ in env.arms])
+
+    def traj_of(vec, state):
+        params = space.constrain(space.unravel(vec))
+        _, traj, _ = rollout(env, state, policy, params, T, record=loss.records, metrics=False,
+                             truncate=truncate or None, checkpoint=checkpoint, jit=False)
+        return traj
+
+    def losses_of(traj, state):
+        ctx = LossContext(dt=env.control_dt, tau_max=jnp.asarray(tau_max, state.time.dtype),
+                          delta_tau_max=env.config.delta_tau_max, tau0=state.controller.tau)
+        return jnp.stack([loss({k: v[:h] for k, v in traj.items()}, ctx)[0] for h in horizons])
+
+    def value(vec, state):
+        return losses_of(traj_of(vec, state), state)
+
+    def grads(vec, state):
+        traj, vjp = jax.vjp(lambda v: traj_of(v, state), vec)
+        cot = jax.jacrev(lambda tr: losses_of(tr, state))(traj)  # pytree with a leading len(H) axis
+        return jax.vmap(lambda c: vjp(c)[0])(cot)
+
+    return value, grads
+
+
+def cos(a, b):
+    return float(a @ b / max(np.linalg.norm(a) * np.linalg.norm(b), 1e-300))
+
+
+def main(argv=None):
+    a = parse(argv)
+    out = Path(a.out)
+    out.mkdir(parents=True, exist_ok=True)
+    import jax
+    import jax.numpy as jnp
+
+    from impedax import tuning
+    from impedax.sim import policies
+
+    T, H = max(a.horizons), a.horizons
+    quick = a.quick
+    env, space, _, _ = build_env("panda_wipe", quick)
+    loss_nom = tuning.wiping_loss()
+    state = env.reset(jax.random.PRNGKey(a.seed), a.n_envs)
+    x0 = jnp.asarray(space.ravel(space.init()))
+    d = int(x0.size)
+    res = dict(args=vars(a), device=str(jax.devices()[0]), n_params=d, horizons=H, windows=a.windows,
+               variants={}, smoothed={})
+
+    # smoothed reference on the nominal model and loss: forward rollouts of theta +- sigma e_i, chunked
+    value, _ = _prefix_losses(env, space, loss_nom, policies.impedance_policy, T, H, None, False)
+    pop = jax.jit(jax.vmap(value, in_axes=(0, None)))
+    eps = np.asarray(jax.random.normal(jax.random.PRNGKey(a.seed + 1), (a.pairs, d)))
+    cands = np.concatenate([x0 + a.sigma * eps, x0 - a.sigma * eps])
+    t0 = time.perf_counter()
+    ls = []
+    for i in range(0, len(cands), a.chunk):
+        c = cands[i:i + a.chunk]
+        c = np.concatenate([c, np.broadcast_to(c[-1:], (a.chunk - len(c), d))]) if len(c) < a.chunk else c
+        ls.append(np.asarray(pop(jnp.asarray(c), state)))
+        print(f"  smoothed: {min(i + a.chunk, len(cands))}/{len(cands)} candidates, {time.perf_counter() - t0:.0f} s",
+              flush=True)
+    ls = np.concatenate(ls)[:len(cands)]  # (2N, len(H))
+    diff = ls[:a.pairs] - ls[a.pairs:]  # (N, len(H))
+    g_s = np.einsum("nh,nd->hd", diff, eps) / (2 * a.pairs * a.sigma)
+    half = a.pairs // 2
+    g_1 = np.einsum("nh,nd->hd", diff[:half], eps[:half]) / (2 * half * a.sigma)
+    g_2 = np.einsum("nh,nd->hd", diff[half:], eps[half:]) / (2 * (a.pairs - half) * a.sigma)
+    for j, h in enumerate(H):
+        c_half = cos(g_1[j], g_2[j])
+        res["smoothed"][str(h)] = dict(norm=float(np.linalg.norm(g_s[j])), split_half_cos=c_half,
+                                       ceiling=2 * c_half / (1 + c_half) if c_half > -1 else None)
+    res["smoothed_wall_s"] = time.perf_counter() - t0
+    print(f"smoothed estimate ({2 * a.pairs} rollouts of {a.n_envs} envs x {T} steps): "
+          f"{res['smoothed_wall_s']:.0f} s; ceilings " +
+          ", ".join(f"H={h}: {res['smoothed'][str(h)]['ceiling']:.2f}" for h in H), flush=True)
+
+    for var in a.variants:
+        soft = dict(solref_time=a.soft) if "soft" in var else None
+        venv = build_env("panda_wipe", quick, soft=soft)[0] if soft else env
+        vloss = tuning.wiping_loss(smooth="smooth" in var)
+        res["variants"][var] = {}
+        for w in a.windows:
+            _, grads = _prefix_losses(venv, space, vloss, policies.impedance_policy, T, H, w, not quick)
+            t0 = time.perf_counter()
+            fn = jax.jit(grads).lower(x0, state).compile()
+            comp = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            g = np.asarray(fn(x0, state))
+            run_s = time.perf_counter() - t0
+            row = {str(h): dict(cos=cos(g[j], g_s[j]), norm=float(np.linalg.norm(g[j])),
+                                finite=bool(np.all(np.isfinite(g[j])))) for j, h in enumerate(H)}
+            res["variants"][var][str(w)] = dict(per_horizon=row, compile_s=comp, run_s=run_s)
+            print(f"  {var:11s} W={w or 'full':>4}: " + ", ".join(f"H={h}: cos {row[str(h)]['cos']:+.2f}" for h in H)
+                  + f"  (compile {comp:.0f} s, run {run_s:.1f} s)", flush=True)
+            (out / "contact_gradients.json").write_text(json.dumps(res, indent=1, default=float))
+    plot(res, out / "contact_gradients.png")
+    print(f"wrote {out}/contact_gradients.json, contact_gradients.png")
+    return res
+
+
+def plot(res, path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    H = res["horizons"]
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for var, rows in res["variants"].items():
+        for w, r in rows.items():
+            ax.plot(H, [r["per_horizon"][str(h)]["cos"] for h in H], marker="o",
+                    label=f"{var}, W={'full' if w == '0' else w}")
+    ax.plot(H, [res["smoothed"][str(h)]["ceiling"] for h in H], "k:", label="noise ceiling of the estimate")
+    ax.set_xscale("log")
+    ax.set_xlabel("horizon H [control steps]")
+    ax.set_ylabel("cos(AD gradient, smoothed gradient)")
+    ax.axhline(0, color="gray", lw=0.5)
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=7)
+    ax.set_title("panda_wipe: gradient quality through contact")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+if __name__ == "__main__":
+    sys.exit(0 if main() else 1)
