@@ -13,6 +13,7 @@ torque stays finite and the state never holds a NaN (the rule and its reasons: :
 
 from __future__ import annotations
 
+import functools
 from typing import Optional
 
 import jax
@@ -238,6 +239,13 @@ def step(config: ControllerConfig, state: ControllerState, measurement: Measurem
     valid inputs (the rule: :mod:`impedax.faults`).
     """
     check_step_inputs(config, state, measurement, command, filters)
+    return _step_compiled(config, state, measurement, command, filters)
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _step_compiled(config, state, measurement, command, filters):
+    """The step as one jitted function (config static): an eager call compiles once per config and input
+    structure instead of dispatching ~300 operations one by one; inside an outer ``jit`` it is inlined."""
     fn = lambda s, m, c, f: _step_single(config, s, m, c, f)  # noqa: E731
     for _ in range(jnp.ndim(measurement.q) - 1):
         fn = _vmap_level(fn)
