@@ -89,6 +89,19 @@ def test_space_pytrees_schedule_mlp_and_flat_view():
         tuning.Space(g, (tuning.Free(), tuning.Free()))
 
 
+def test_force_smooth_is_the_force_term_of_a_low_passed_force():
+    T, B = 200, 2
+    ctx = tuning.LossContext(dt=0.001, tau_max=jnp.ones((1, 7)), delta_tau_max=1.0, force_tau=0.02)
+    t = np.arange(T) * 0.001
+    chatter = 10.0 + 10.0 * np.sign(np.sin(2 * np.pi * t / 0.004))  # 0 / 20 N every 2 ms: mean 10 N
+    traj = dict(contact_force=jnp.asarray(np.stack([np.full(T, 9.0), chatter], 1)[..., None]),
+                commanded_force=jnp.full((T, B, 1), 10.0), active=jnp.ones((T, B, 1)))
+    smooth = jax.jit(lambda tr: tuning.TERMS["force_smooth"](tr, ctx))(traj)  # traceable under jit
+    raw = tuning.TERMS["force"](traj, ctx)
+    np.testing.assert_allclose(smooth[0], raw[0], rtol=1e-9)  # a constant force: the same value (0.01)
+    assert raw[1] > 0.9 and smooth[1] < 0.1 * raw[1]  # per-step chatter scored, its low-passed mean much less
+
+
 # ------------------------------------------------------------------------------------------ save / load
 
 

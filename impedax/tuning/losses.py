@@ -27,6 +27,7 @@ over envs. Built-in terms (all dimensionless or in SI units, documented per term
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Any, Callable, Dict, Mapping, Optional
 
 import jax
@@ -90,7 +91,7 @@ def force(traj, ctx: LossContext):
 
 
 def force_smooth(traj, ctx: LossContext):
-    a = float(jnp.exp(-ctx.dt / ctx.force_tau))
+    a = math.exp(-float(ctx.dt) / float(ctx.force_tau))  # static: dt and tau are Python numbers
     f = traj["contact_force"]
 
     def ema(carry, x):
