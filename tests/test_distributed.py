@@ -31,7 +31,9 @@ SCRIPT = textwrap.dedent(r"""
     ref = np.asarray(step(s, m, c))
     sh = step(*dist.shard((s, m, c), mesh))
     out["controller_devices"] = len(sh.sharding.device_set)
-    out["controller_err"] = float(np.max(np.abs(np.asarray(sh) - ref)))
+    # relative to the torque scale (|tau| ~ 1e3 Nm with these random Jacobians): float32 roundoff differs with the
+    # per-device batch size (8 vs 64 rows vectorise differently)
+    out["controller_err"] = float(np.max(np.abs(np.asarray(sh) - ref)) / np.max(np.abs(ref)))
 
     # 2. gradients of a batch-mean loss are reduced across devices: equal to the single-device gradient
     def loss(k, s, m, c):
@@ -101,7 +103,7 @@ def test_sharded_batch_matches_single_device():
     line = [x for x in proc.stdout.splitlines() if x.startswith("RESULT")][-1]
     r = json.loads(line[len("RESULT"):])
     assert r["controller_devices"] == 8
-    assert r["controller_err"] < 1e-4
+    assert r["controller_err"] < 1e-6  # float32 eps ~ 1.2e-7
     assert r["grad_rel_err"] < 1e-5  # (a NaN fails too)
     assert r["state_devices"] == 8
     assert "final_position_error" in r["eval_metrics"] and r["eval_max_rel_err"] <= 1.0, r["eval_rel_err"]
