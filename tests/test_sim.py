@@ -315,6 +315,24 @@ def test_long_run_c_backend_randomized(panda):
     del tc
 
 
+def test_c_backend_gathers_mass_matrix_only_when_read(panda, reach_env):
+    """The C loop calls ``mj_fullM`` only where the jitted control function reads the mass matrix: not for
+    the default (exact projector) controller; for the dynamic projector the buffer it sees is MuJoCo's M."""
+    import mujoco
+
+    rollout(reach_env, reach_env.reset(KEY, B), n_steps=1)
+    assert reach_env.engine._jitted[reach_env.control_fn(impedance_policy)][1] is False
+    env = Env(panda, controller=Env.default_config(7, nullspace="dynamic"), task=Hold())
+    _, tr, _ = rollout(env, env.reset(KEY, 2), n_steps=3, record=("tau",))
+    reads = env.engine._jitted[env.control_fn(impedance_policy)][1]
+    batch = env.engine.batch(2, env.reset(KEY, 2).model)
+    full = np.zeros((2, env.model.nv, env.model.nv))
+    for b, d in enumerate(batch.datas):  # M at the last sensed state (mj_step1 ran before mj_step2)
+        mujoco.mj_fullM(env.model, d, full[b])
+    assert reads and np.all(np.isfinite(tr["tau"]))
+    np.testing.assert_allclose(batch.mass, full, rtol=0, atol=1e-12)
+
+
 # ------------------------------------------------------------------------------------------------ MJX
 
 

@@ -2,9 +2,11 @@
 
 ``SimState.physics`` is a :class:`~impedax.sim.state.PhysicsState` (numpy, B leading). One control period:
 ``mj_step1`` of every env (position/velocity stages), their raw kinematics copied into (B, ...) buffers
-(``mj_jacSite``, ``mj_fullM``, ``qfrc_bias``, body and site poses), ONE jitted call that turns them into
-measurements (:meth:`CBackend.measure`, the same math as :func:`impedax.measure.measure_mujoco`) and runs
-the caller's control function for the whole batch, then per env ``ctrl``/``xfrc_applied``, ``mj_step2``,
+(``mj_jacSite``, ``qfrc_bias``, body and site poses; ``mj_fullM`` only where the control function reads
+the mass matrix: decided once per control function by dead-code elimination of its traced jaxpr), ONE
+jitted call that turns them into measurements
+(:meth:`CBackend.measure`, the same math as :func:`impedax.measure.measure_mujoco`) and runs the caller's
+control function for the whole batch, then per env ``ctrl``/``xfrc_applied``, ``mj_step2``,
 ``substeps - 1`` ``mj_step`` s and the contact force readout (``mj_contactForce``).
 
 Inside :meth:`CBackend.loop` the physics stays in the ``MjData`` between steps (the carried ``physics``
@@ -36,6 +38,14 @@ class Live:
         self.batch, self.version = batch, version
 
 
+def raw_fields(m: mujoco.MjModel, n_arms: int):
+    """(name, per-env shape) of the raw quantities the C loop gathers (one (B, ...) buffer each; the mass
+    matrix has a buffer of its own: the C loop fills it only where the control function reads it)."""
+    return (("qpos", (m.nq,)), ("qvel", (m.nv,)), ("qfrc_bias", (m.nv,)), ("site_xpos", (m.nsite, 3)),
+            ("xpos", (m.nbody, 3)), ("xmat", (m.nbody, 9)), ("xquat", (m.nbody, 4)),
+            ("jacp", (n_arms, 3, m.nv)), ("jacr", (n_arms, 3, m.nv)))
+
+
 class _Batch:
     """Per-env ``MjModel``/``MjData`` and the (B, ...) raw buffers the loop writes into."""
 
@@ -54,11 +64,10 @@ class _Batch:
         self.sites = [int(s) for s in layout.sites]
         self.table = set(int(g) for g in layout.table_geoms)
         m, A = base, layout.n_arms
-        z = lambda *s: np.zeros((B,) + s)  # noqa: E731
-        self.raw = dict(qpos=z(m.nq), qvel=z(m.nv), qfrc_bias=z(m.nv), site_xpos=z(m.nsite, 3),
-                        xpos=z(m.nbody, 3), xmat=z(m.nbody, 9), xquat=z(m.nbody, 4), jacp=z(A, 3, m.nv),
-                        jacr=z(A, 3, m.nv), mass=z(m.nv, m.nv))
-        self.ctrl = z(m.nu)
+        self.state = {k: np.zeros((B,) + s) for k, s in raw_fields(m, A)}  # what the jitted call receives
+        self.mass = np.zeros((B, m.nv, m.nv))  # filled only where the control function reads it
+        self.raw = dict(self.state, mass=self.mass)
+        self.ctrl = np.zeros((B, m.nu))
         self.disturbed = np.zeros(B, bool)  # xfrc_applied set in the last step
         self.version = 0  # bumped by every step: a Live token of an older step is stale
 
@@ -74,6 +83,20 @@ class _Batch:
         return PhysicsState(qpos=np.stack([d.qpos for d in ds]), qvel=np.stack([d.qvel for d in ds]),
                             act=np.stack([d.act for d in ds]),
                             qacc_warmstart=np.stack([d.qacc_warmstart for d in ds]), time=np.array([d.time for d in ds]))
+
+
+def _reads_mass(fn, batch: _Batch, inputs) -> bool:
+    """Whether the jitted ``fn(state, mass, inputs)`` depends on ``mass``: dead-code elimination of the
+    jaxpr it is traced to (``fn.trace``: the trace its first call reuses); True when that cannot be decided.
+    Where it does not, the C loop skips ``mj_fullM``."""
+    try:
+        from jax._src.interpreters import partial_eval as pe
+
+        jaxpr = fn.trace(batch.state, batch.mass, inputs).jaxpr.jaxpr
+        _, used = pe.dce_jaxpr(jaxpr, [True] * len(jaxpr.outvars))
+        return bool(used[len(batch.state)])  # the flat arguments: the state's leaves, then mass
+    except Exception:  # noqa: BLE001 (internal API: keep the mass matrix)
+        return True
 
 
 class CBackend:
@@ -131,17 +154,23 @@ class CBackend:
         return Measurement(q=raw["qpos"][:, L.qpos_adr], dq=raw["qvel"][:, L.dof_adr], position=position,
                            orientation=orientation, jacobian=jac, mass_matrix=mass, bias=raw["qfrc_bias"][:, L.dof_adr])
 
-    def sense(self, batch: _Batch):
-        """``mj_step1`` of every env; the raw kinematics in ``batch.raw`` (also usable after ``mj_forward``)."""
+    def sense(self, batch: _Batch, mass: bool = True):
+        """``mj_step1`` of every env; the raw quantities in ``batch.raw`` (also usable
+        after ``mj_forward``); ``mass=False``: no ``mj_fullM`` (the control function does not read it)."""
         raw = batch.raw
         jp, jr, M = raw["jacp"], raw["jacr"], raw["mass"]
+        qp, qv, qb, sx, xp, xm, xq = (raw[k] for k in ("qpos", "qvel", "qfrc_bias", "site_xpos", "xpos", "xmat",
+                                                       "xquat"))
+        sites = tuple(enumerate(batch.sites))
+        step1, jac, full = mujoco.mj_step1, mujoco.mj_jacSite, mujoco.mj_fullM
         for b, (m, d) in enumerate(zip(batch.models, batch.datas)):  # _gather inlined: the hot loop
-            mujoco.mj_step1(m, d)
-            for i, s in enumerate(batch.sites):
-                mujoco.mj_jacSite(m, d, jp[b, i], jr[b, i], s)
-            mujoco.mj_fullM(m, d, M[b])
-            raw["qpos"][b], raw["qvel"][b], raw["qfrc_bias"][b] = d.qpos, d.qvel, d.qfrc_bias
-            raw["site_xpos"][b], raw["xpos"][b], raw["xmat"][b], raw["xquat"][b] = d.site_xpos, d.xpos, d.xmat, d.xquat
+            step1(m, d)
+            for i, s in sites:
+                jac(m, d, jp[b, i], jr[b, i], s)
+            if mass:
+                full(m, d, M[b])
+            qp[b], qv[b], qb[b] = d.qpos, d.qvel, d.qfrc_bias
+            sx[b], xp[b], xm[b], xq[b] = d.site_xpos, d.xpos, d.xmat, d.xquat
         return raw
 
     @staticmethod
@@ -162,11 +191,13 @@ class CBackend:
             self._gather(batch, b, m, d)
         return self.measure(batch.raw)
 
-    def _control_call(self, control):
-        fn = self._jitted.get(control)
-        if fn is None:
-            fn = self._jitted[control] = jax.jit(lambda raw, inputs: control(self.measure(raw), inputs))
-        return fn
+    def _control_call(self, control, batch: _Batch, inputs):
+        """``(jitted (state, mass, inputs) -> control's outputs, whether it reads the mass matrix)``."""
+        got = self._jitted.get(control)
+        if got is None:
+            fn = jax.jit(lambda state, mass, inputs: control(self.measure(dict(state, mass=mass)), inputs))
+            got = self._jitted[control] = (fn, _reads_mass(fn, batch, inputs))
+        return got
 
     def step(self, physics, model, control, inputs):
         L = self.layout
@@ -177,22 +208,25 @@ class CBackend:
                 raise ValueError("a loop's intermediate state was reused after the loop moved on")
         else:
             batch.load(physics)
-        raw = self.sense(batch)
-        tau, wrench, inputs, out = self._control_call(control)(raw, inputs)
+        fn, mass = self._control_call(control, batch, inputs)
+        self.sense(batch, mass)
+        tau, wrench, inputs, out = fn(batch.state, batch.mass, inputs)
         ctrl = batch.ctrl
         ctrl[:, L.actuators.ravel()] = np.asarray(tau, float).reshape(B, -1)
         w = np.asarray(wrench, float)
         disturbed = np.any(w != 0.0, axis=(1, 2))
         cf = np.zeros((B, A))
+        touch = (disturbed | batch.disturbed).tolist() if disturbed.any() or batch.disturbed.any() else None
+        more = range(L.substeps - 1)
         for b, (m, d) in enumerate(zip(batch.models, batch.datas)):
             d.ctrl[:] = ctrl[b]
-            if disturbed[b] or batch.disturbed[b]:
+            if touch is not None and touch[b]:
                 d.xfrc_applied[:] = 0.0
                 if disturbed[b]:
                     d.xfrc_applied[L.flange_bodies] = flange_xfrc(np, w[b], d.site_xpos[L.sites], d.xipos[L.flange_bodies],
                                                                   d.xmat[L.bases].reshape(-1, 3, 3))
             mujoco.mj_step2(m, d)
-            for _ in range(L.substeps - 1):
+            for _ in more:
                 mujoco.mj_step(m, d)
             if batch.table:
                 cf[b] = self._contact_force_one(batch, m, d)
