@@ -17,8 +17,8 @@ control period (``physics_substeps`` physics steps; 1 for the embedded models at
 
 MuJoCo C (``--c``, batches ``--c-batches``, CPU): ``physics`` (``mj_step1``, ``ctrl = qfrc_bias``,
 ``mj_step2`` per env) vs ``impedax`` (``impedax.sim.rollout`` on the C backend: per env ``mj_step1``,
-``mj_jacSite``, ``mj_fullM`` (only where the control function reads the mass matrix) and raw array copies
-into one packed buffer, then one jitted batched measurement + controller call per control step), and
+``mj_jacSite``, ``mj_fullM`` (only where the control function reads the mass matrix) and raw array
+copies, then one jitted batched measurement + controller call per control step), and
 ``impedax-packed``: an independent loop with the controller as one AOT-compiled batched
 executable over packed arrays (``impedax.realtime``'s layouts; a cross-check of the same closed loop, see
 ``_packed_c_loop``).
