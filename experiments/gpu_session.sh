@@ -28,17 +28,19 @@ GV=${GV:-off/full/default,step/full/default,solver/straight_through/default,ever
 want gradients_opts && part gradients_opts ${GO_S:-250} bench_gradients.py --horizons 100 --batches 1024 --repeat 3 --variants $GV
 want kernels && part kernels ${K_S:-60} bench_kernels.py --impl current,legacy --time --batches 1,1024,4096 --cases step-exact-cholesky,grad-projector-exact-cholesky
 want gradients_tune && part gradients_tune ${GT_S:-110} bench_gradients.py --horizons 300 --batches 256 --repeat 3 --variants off/full/default,solver/straight_through/default
-# tuning (issue 15; TUNING): one task per part, ~4 min each on an H100 (compiles ~2 min of it); the test set is
-# the same 1024 envs (fixed seeds) in every tuning part. Core: t14_track t14_wipe sched_track mlp_track
-# contact_nom wipe_soft (~20 min); more: t14_iiwa sched_wipe contact_soft.
+# tuning (issue 15; TUNING): one task per part; the test set is the same 1024 envs (fixed seeds) in every tuning
+# part. Measured on an H200 (session 4, results/gpu/2026-12-16-s4): t14_track got through adam, many and cmaes in
+# 280 s (compiles 76-113 s per gradient method) and was cut before results.json: give each part ~540 s (TS) and run
+# ONE tuning part per device call. Core: t14_track t14_wipe sched_track mlp_track contact_nom wipe_soft;
+# more: t14_iiwa sched_wipe contact_soft.
 T14="--n-envs 128 --grad-envs 32 --test-envs 1024 --horizon 300 --popsize 16 --learners 8 --budget-env-steps 288000 --bb-factor 50 --method-time-s 20 --lr 0.2"
-want t14_track && part t14_track 280 tune_gains.py --tasks panda_track --params gains $T14
-want t14_wipe && part t14_wipe 280 tune_gains.py --tasks panda_wipe --params gains $T14 --methods default,adam,cmaes,sep_cmaes,random,bo
-want t14_iiwa && part t14_iiwa 280 tune_gains.py --tasks iiwa_track --params gains $T14 --methods default,adam,cmaes,sep_cmaes,random,bo
-want sched_track && part sched_track 280 tune_gains.py --tasks panda_track --params schedule --knots 16 $T14
-want sched_wipe && part sched_wipe 280 tune_gains.py --tasks panda_wipe --params schedule --knots 16 $T14 --methods default,adam,sep_cmaes,random
-want mlp_track && part mlp_track 280 tune_gains.py --tasks panda_track --params mlp $T14 --methods default,adam,many,sep_cmaes,random --lr 0.01 --sigma 0.05 --box 0.5
-want wipe_soft && part wipe_soft 200 tune_gains.py --tasks panda_wipe --params gains $T14 --methods default,adam --soft-contact 0.3 --smooth-force
-want contact_nom && part contact_nom 280 contact_gradients.py --horizons 50,100,200,400 --windows 0,50 --variants nominal --n-envs 64 --pairs 64
-want contact_soft && part contact_soft 280 contact_gradients.py --horizons 50,100,200,400 --windows 0,50 --variants soft_smooth,smooth --n-envs 64 --pairs 64
+want t14_track && part t14_track ${TS:-540} tune_gains.py --tasks panda_track --params gains $T14
+want t14_wipe && part t14_wipe ${TS:-540} tune_gains.py --tasks panda_wipe --params gains $T14 --methods default,adam,cmaes,sep_cmaes,random,bo
+want t14_iiwa && part t14_iiwa ${TS:-540} tune_gains.py --tasks iiwa_track --params gains $T14 --methods default,adam,cmaes,sep_cmaes,random,bo
+want sched_track && part sched_track ${TS:-540} tune_gains.py --tasks panda_track --params schedule --knots 16 $T14
+want sched_wipe && part sched_wipe ${TS:-540} tune_gains.py --tasks panda_wipe --params schedule --knots 16 $T14 --methods default,adam,sep_cmaes,random
+want mlp_track && part mlp_track ${TS:-540} tune_gains.py --tasks panda_track --params mlp $T14 --methods default,adam,many,sep_cmaes,random --lr 0.01 --sigma 0.05 --box 0.5
+want wipe_soft && part wipe_soft ${TS:-540} tune_gains.py --tasks panda_wipe --params gains $T14 --methods default,adam --soft-contact 0.3 --smooth-force
+want contact_nom && part contact_nom ${TS:-540} contact_gradients.py --horizons 50,100,200,400 --windows 0,50 --variants nominal --n-envs 64 --pairs 64
+want contact_soft && part contact_soft ${TS:-540} contact_gradients.py --horizons 50,100,200,400 --windows 0,50 --variants soft_smooth,smooth --n-envs 64 --pairs 64
 echo total $SECONDS s
