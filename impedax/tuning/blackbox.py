@@ -25,13 +25,22 @@ import numpy as np
 from impedax.tuning.methods import Method
 
 
+def _require(module: str, package: str):
+    """Import ``module`` or say which package (the ``experiments`` extra) provides it."""
+    import importlib
+
+    try:
+        return importlib.import_module(module)
+    except ImportError as e:
+        raise ImportError(f"this tuning method needs {package}: pip install 'impedax[experiments]'") from e
+
+
 def _finite(losses):
     return np.where(np.isfinite(losses), losses, np.inf)
 
 
 def _evosax(cls_name: str, popsize: int, sigma: float, box: float, name: str) -> Method:
-    from evosax import algorithms
-
+    algorithms = _require("evosax.algorithms", "evosax")
     cls = getattr(algorithms, cls_name)
     P = int(popsize)
     cache = {}
@@ -114,7 +123,7 @@ def bo(box: float = 6.0, n_init: int = 5, pad_to: int = 0, seed: int = 0, name: 
     point (cap the iterations). ``pad_to=P`` evaluates through the population program of P candidates (one
     compile shared with the population methods; the wall-clock then includes P - 1 padded candidates)."""
     def init(problem, x0, key):
-        from bayes_opt import BayesianOptimization
+        BayesianOptimization = _require("bayes_opt", "bayesian-optimization").BayesianOptimization
 
         names = [f"x{i:04d}" for i in range(problem.dim)]
         opt = BayesianOptimization(f=None, pbounds={n: (-box, box) for n in names}, random_state=seed, verbose=0,
