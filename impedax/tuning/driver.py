@@ -98,6 +98,15 @@ def _compile_total(obj) -> float:
     return float(sum(obj.compile_s.values()))
 
 
+def stop_reason(since: int, patience: Optional[int], wall: float, time_limit_s: Optional[float]) -> Optional[str]:
+    """The shared stop rule of the tuning loops: ``"early_stop"`` after ``patience`` iterations without
+    improvement, ``"time"`` once ``wall`` [s] reaches ``time_limit_s``, else ``None``."""
+    if patience is not None and since >= patience:
+        return "early_stop"
+    if time_limit_s is not None and wall >= time_limit_s:
+        return "time"
+    return None
+
 def run(method: Method, problem: Problem, x0=None, *, budget_env_steps: Optional[float] = None,
         time_limit_s: Optional[float] = None, max_iters: Optional[int] = None, validation=None,
         eval_every: int = 1, patience: Optional[int] = None, min_delta: float = 1e-3, key=None,
@@ -190,11 +199,9 @@ def run(method: Method, problem: Problem, x0=None, *, budget_env_steps: Optional
         if i == 1 and not math.isfinite(loss):
             stopped = "non_finite"
             break
-        if patience is not None and validation is not None and since >= patience:
-            stopped = "early_stop"
-            break
-        if time_limit_s is not None and wall >= time_limit_s:
-            stopped = "time"
+        reason = stop_reason(since, patience if validation is not None else None, wall, time_limit_s)
+        if reason is not None:
+            stopped = reason
             break
     if bar is not None:
         bar.close()

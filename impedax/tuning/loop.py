@@ -15,6 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from impedax.tuning.driver import stop_reason
 from impedax.tuning.objective import Objective
 
 Array = Any
@@ -155,11 +156,9 @@ def tune(objective: Objective, states, optimizer: Optional[optax.GradientTransfo
             bar.set_postfix(loss=f"{loss:.4g}", best=f"{best:.4g}", g=f"{gnorm:.2g}")
         if callback is not None:
             callback(h)
-        if patience is not None and since_best >= patience:
-            stopped = "early_stop"
-            break
-        if time_limit_s is not None and wall >= time_limit_s:
-            stopped = "time"
+        reason = stop_reason(since_best, patience, wall, time_limit_s)
+        if reason is not None:
+            stopped = reason
             break
     if bar is not None:
         bar.close()
