@@ -57,7 +57,8 @@ def gradient(optimizer: Optional[optax.GradientTransformation] = None, clip_norm
 
     Every update draws its env batch from the problem (fresh randomized envs when ``problem.fresh``) of
     ``batch_size`` envs (default: the problem's B), independent of the validation batch. Non-finite gradient
-    entries are zeroed; one iteration costs B x T env-steps (the backward pass costs wall-clock only).
+    entries are zeroed; one iteration costs B x T env-steps (the backward pass costs wall-clock only; 2 x B x T
+    with time-parallel windows, ``Objective(parallel=True)``).
     """
     opt = _chain(optimizer, clip_norm)
     step = jax.jit(lambda g, s, x: _apply(opt, g, s, x))
@@ -73,10 +74,10 @@ def gradient(optimizer: Optional[optax.GradientTransformation] = None, clip_norm
         g = sp.ravel(grad)
         x, o = step(g, state["opt"], state["x"])
         gnorm = float(jnp.linalg.norm(g))
-        return dict(x=x, opt=o), dict(loss=float(loss), env_steps=problem.env_steps(st.time.shape[0]),
+        return dict(x=x, opt=o), dict(loss=float(loss), env_steps=problem.gradient_env_steps(st.time.shape[0]),
                                       grad_norm=gnorm, terms={k: float(v) for k, v in terms.items()})
 
-    return Method(name, init, update, lambda p: p.env_steps(batch_size or p.batch_size),
+    return Method(name, init, update, lambda p: p.gradient_env_steps(batch_size or p.batch_size),
                   lambda s: s["x"][None])
 
 
@@ -123,7 +124,8 @@ def many(k: int, optimizer: Optional[optax.GradientTransformation] = None, lr_sc
         x, o = step(grads, state["opt"], state["x"], scales.astype(state["x"].dtype))
         losses = np.asarray(losses, float)
         return dict(x=x, opt=o), dict(loss=float(np.nanmin(losses)) if np.any(np.isfinite(losses)) else float("nan"),
-                                      losses=losses.tolist(), env_steps=k * problem.env_steps(st.time.shape[1]),
+                                      losses=losses.tolist(), env_steps=k * problem.gradient_env_steps(st.time.shape[1]),
                                       grad_norm=np.linalg.norm(np.asarray(grads), axis=-1).tolist())
 
-    return Method(name, init, update, lambda p: k * p.env_steps(batch_size or p.batch_size), lambda s: s["x"])
+    return Method(name, init, update, lambda p: k * p.gradient_env_steps(batch_size or p.batch_size),
+                  lambda s: s["x"])

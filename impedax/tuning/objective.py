@@ -6,7 +6,9 @@ the mean loss over a batch of envs (a :class:`impedax.sim.SimState` from ``env.r
 - :meth:`Objective.value_and_grad`: reverse mode through ``lax.scan`` over control steps (for gradient
   descent); truncated backpropagation with ``truncate=k`` (``stop_gradient`` on the carried simulation
   state every k steps: the gradient keeps the within-window effect of the parameters), ``checkpoint=True``
-  rematerialises each step (``jax.checkpoint``) so memory does not grow with the horizon.
+  rematerialises each step (``jax.checkpoint``) so memory does not grow with the horizon; with
+  ``parallel=True`` the truncation windows run side by side (:func:`impedax.sim.windows.rollout_windows`:
+  the same values and gradient, a reverse pass ``truncate`` steps long instead of ``n_steps``).
 - :meth:`Objective.value`: the forward rollout only (for black-box methods).
 - :meth:`Objective.population`: the forward rollout of P candidate parameter vectors at once, every
   candidate on the same env batch (``vmap`` over candidates: one program of P x B envs).
@@ -32,7 +34,7 @@ import numpy as np
 import impedax as ix
 from impedax._struct import pytree_dataclass
 from impedax.filters import FilterParams
-from impedax.sim import Env, impedance_policy, rollout
+from impedax.sim import Env, impedance_policy, rollout, windows
 from impedax.tuning.losses import Loss, LossContext
 from impedax.tuning.params import Space
 
@@ -98,6 +100,9 @@ class Objective:
       policy: ``(observation, params, key) -> Command`` (default :func:`impedax.sim.impedance_policy`).
       truncate: truncated backpropagation every ``truncate`` steps (``None``: full backpropagation).
       checkpoint: rematerialise each step in the backward pass (bounded memory, ~1.3-2x compute).
+      parallel: with ``truncate``: the windows side by side, stacked on the env batch (time-parallel
+        truncated backpropagation, :mod:`impedax.sim.windows`); one rollout then simulates 2 x B x T
+        env-steps (:meth:`env_steps_per_rollout`).
       context: keyword overrides of :class:`LossContext` (e.g. ``position_scale``).
 
     All methods take ``(theta, state)`` with ``state`` from ``env.reset(key, B)``; the loss is the mean over
@@ -105,7 +110,7 @@ class Objective:
     """
 
     def __init__(self, env: Env, space: Space, loss: Loss, n_steps: int, policy=impedance_policy,
-                 truncate: Optional[int] = None, checkpoint: bool = False, **context):
+                 truncate: Optional[int] = None, checkpoint: bool = False, parallel: bool = False, **context):
         if not env.engine.traceable:
             raise ValueError("Objective needs an MJX env (backend='mjx')")
         if int(n_steps) < 1:
@@ -115,6 +120,11 @@ class Objective:
         self.env, self.space, self.loss, self.policy = env, space, loss, policy
         self.n_steps = int(n_steps)
         self.truncate = None if truncate is None else int(truncate)
+        self.parallel = bool(parallel)
+        if self.parallel:
+            if self.truncate is None:
+                raise ValueError("parallel=True runs the truncation windows side by side: give truncate=W")
+            windows.check_window(self.n_steps, self.truncate)
         # True/False, or a remat option of impedax.sim.rollout ('step', 'dots', 'solver', 'every:K')
         self.checkpoint = checkpoint if isinstance(checkpoint, str) else bool(checkpoint)
         self.context = dict(context)
@@ -126,9 +136,21 @@ class Objective:
 
     def rollout_loss(self, theta, state):
         """Pure (traceable) ``(loss, terms)`` of one parameter set on the env batch ``state``."""
+        return self._loss(theta, state, windowed=False)
+
+    def gradient_loss(self, theta, state):
+        """:meth:`rollout_loss` as the gradient programs compute it: the same value; with ``parallel`` the
+        truncation windows side by side (what :meth:`value_and_grad` differentiates)."""
+        return self._loss(theta, state, windowed=self.parallel)
+
+    def _loss(self, theta, state, windowed):
         params = self.space.constrain(theta)
-        _, traj, _ = rollout(self.env, state, self.policy, params, self.n_steps, record=self.loss.records,
-                             metrics=False, truncate=self.truncate, checkpoint=self.checkpoint, jit=False)
+        if windowed:
+            _, traj = windows.rollout_windows(self.env, state, self.policy, params, self.n_steps, self.truncate,
+                                              record=self.loss.records, checkpoint=self.checkpoint, jit=False)
+        else:
+            _, traj, _ = rollout(self.env, state, self.policy, params, self.n_steps, record=self.loss.records,
+                                 metrics=False, truncate=self.truncate, checkpoint=self.checkpoint, jit=False)
         ctx = LossContext(dt=self.env.control_dt, tau_max=jnp.asarray(self._tau_max, state.time.dtype),
                           delta_tau_max=self.env.config.delta_tau_max, tau0=state.controller.tau, **self.context)
         total, terms = self.loss(traj, ctx)
@@ -140,7 +162,7 @@ class Objective:
 
     def _many_value_and_grad(self, vecs, states):
         def one(vec, st):
-            return jax.value_and_grad(lambda v: self.rollout_loss(self.space.unravel(v), st), has_aux=True)(vec)
+            return jax.value_and_grad(lambda v: self.gradient_loss(self.space.unravel(v), st), has_aux=True)(vec)
         return jax.vmap(one)(vecs, states)
 
     # ------------------------------------------------------------------------------------ compiled calls
@@ -164,7 +186,7 @@ class Objective:
     def value_and_grad(self, theta, state):
         """``((loss, terms), d loss / d theta)`` by reverse mode through the rollout."""
         check_differentiable(self.env)
-        return self._call("value_and_grad", jax.value_and_grad(self.rollout_loss, has_aux=True), theta, state)
+        return self._call("value_and_grad", jax.value_and_grad(self.gradient_loss, has_aux=True), theta, state)
 
     def population(self, vecs, state):
         """Forward rollouts of P flat parameter vectors ``vecs`` (P, space.size) on the same env batch:
@@ -192,7 +214,7 @@ class Objective:
                 self._get("value", self.rollout_loss, theta, state)
             elif m == "value_and_grad":
                 check_differentiable(self.env)
-                self._get("value_and_grad", jax.value_and_grad(self.rollout_loss, has_aux=True), theta, state)
+                self._get("value_and_grad", jax.value_and_grad(self.gradient_loss, has_aux=True), theta, state)
             else:
                 raise ValueError(f"unknown method {m!r}")
         return dict(self.compile_s)
@@ -201,3 +223,8 @@ class Objective:
     def env_steps(state, n_steps) -> int:
         """Simulated env-steps of one rollout of ``state``'s batch: B x n_steps."""
         return int(state.time.shape[0]) * int(n_steps)
+
+    def gradient_env_steps(self, n_envs: int) -> int:
+        """Simulated env-steps of one gradient of ``n_envs`` envs: B x T, twice that with ``parallel`` (the
+        gradient-free pass that finds the windows' start states, then the windows)."""
+        return int(n_envs) * self.n_steps * (2 if self.parallel else 1)

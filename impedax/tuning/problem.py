@@ -54,6 +54,10 @@ class Problem:
         """Simulated env-steps of one rollout of ``n_envs`` envs (n_envs x horizon)."""
         return int(n_envs) * self.objective.n_steps
 
+    def gradient_env_steps(self, n_envs: int) -> int:
+        """Simulated env-steps of one gradient of ``n_envs`` envs (:meth:`Objective.gradient_env_steps`)."""
+        return self.objective.gradient_env_steps(n_envs)
+
     def _reset(self, key, n, randomization=None):
         env = self.objective.env
         if randomization is None:
