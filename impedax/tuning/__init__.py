@@ -21,7 +21,7 @@ stopping on a validation batch, per-iteration env-steps and wall-clock)::
 
 Modules: :mod:`~impedax.tuning.params` (parameter spaces and transforms), :mod:`~impedax.tuning.losses`
 (loss terms), :mod:`~impedax.tuning.objective` (differentiable rollouts), :mod:`~impedax.tuning.loop`
-(:func:`tune`, the plain gradient loop), :mod:`~impedax.tuning.problem`, :mod:`~impedax.tuning.methods`
+(:func:`tune`, plain gradient descent on the driver), :mod:`~impedax.tuning.problem`, :mod:`~impedax.tuning.methods`
 (gradient methods), :mod:`~impedax.tuning.blackbox` (CMA-ES, Sep-CMA-ES, SNES, random search, BO),
 :mod:`~impedax.tuning.driver` (:func:`run`), :mod:`~impedax.tuning.io` (JSON in/out, back into ``Command``/``ControllerConfig``).
 """

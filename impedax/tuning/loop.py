@@ -1,12 +1,12 @@
-"""The gradient tuning loop: any optax optimizer over an :class:`Objective`, with progress, early stopping,
-an env-step budget, a loss curve (JSON) and the best parameters written out."""
+"""Plain gradient descent: any optax optimizer over an :class:`Objective`, run by the one driver
+(:func:`impedax.tuning.run`: progress, early stopping, an env-step budget, a time limit), with a loss curve
+(JSON) and the best parameters written out."""
 
 from __future__ import annotations
 
 import dataclasses
 import json
 import math
-import time
 from pathlib import Path
 from typing import Any, Callable, List, Optional, Union
 
@@ -15,8 +15,10 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from impedax.tuning.driver import stop_reason
+from impedax.tuning.driver import run
+from impedax.tuning.methods import Method
 from impedax.tuning.objective import Objective
+from impedax.tuning.problem import Problem
 
 Array = Any
 
@@ -73,7 +75,7 @@ def tune(objective: Objective, states, optimizer: Optional[optax.GradientTransfo
       theta0: starting unconstrained parameters (default ``objective.space.init()``).
       clip_norm: global-norm gradient clipping before the optimizer (``None``: off).
       patience: stop when the best loss has not improved by a relative ``min_delta`` for this many
-        iterations (``None``: never).
+        iterations (``None``: never); an iteration with a non-finite loss counts as no improvement.
       budget_env_steps: stop before an iteration would exceed this many simulated env-steps.
       progress: a tqdm progress bar.
       callback: called with each iteration's history dict.
@@ -84,6 +86,10 @@ def tune(objective: Objective, states, optimizer: Optional[optax.GradientTransfo
         split over its devices and the parameters replicated, so the batch-mean loss and its gradient are
         reduced across devices by XLA (GSPMD); the batch size must be a multiple of the mesh size.
 
+    The loop is :func:`impedax.tuning.run` (its budget, time limit, early stopping, history and timing) with
+    one gradient step per iteration on the ``theta`` pytree; the answer is chosen and early stopping decided
+    on the training loss (the loss of the parameters before each update), there is no validation batch.
+    The wall-clock of an iteration includes drawing its env batch (callable ``states``).
     Non-finite gradients skip the update (``optax.apply_if_finite`` semantics); a non-finite loss on the
     first iteration stops the loop. Returns a :class:`TuneResult`.
     """
@@ -94,9 +100,9 @@ def tune(objective: Objective, states, optimizer: Optional[optax.GradientTransfo
         opt = optax.chain(optax.clip_by_global_norm(float(clip_norm)), opt)
     if n_iters < 1:
         raise ValueError("n_iters must be >= 1")
-    theta = objective.space.init() if theta0 is None else theta0
+    sp = objective.space
+    theta = sp.init() if theta0 is None else theta0
     opt_state = opt.init(theta)
-    update = jax.jit(lambda g, s, p: _update(opt, g, s, p))
     key = jax.random.PRNGKey(0) if key is None else key
     draw = states if callable(states) else (lambda i, k: states)
     if mesh is not None:
@@ -107,70 +113,81 @@ def tune(objective: Objective, states, optimizer: Optional[optax.GradientTransfo
         fixed = None if callable(states) else distributed.shard(states, mesh)
         raw = draw
         draw = (lambda i, k: fixed) if fixed is not None else (lambda i, k: distributed.shard(raw(i, k), mesh))
-
-    it = range(n_iters)
-    bar = None
-    if progress:
-        from tqdm.auto import tqdm
-        bar = it = tqdm(it, desc="tune", unit="it")
+    key, sub = jax.random.split(key)
+    first = draw(0, sub)  # drawn ahead: its size prices every iteration for the budget
+    x0 = sp.ravel(theta)
+    scorer = _TrainingLoss()
     hist: List[dict] = []
-    best, best_theta, since_best, stopped = math.inf, theta, 0, "iterations"
-    env_steps, wall = 0, 0.0
-    compile_before = objective.compile_s.get("value_and_grad", 0.0)
-    compile_s = 0.0
-    for i in it:
-        key, sub = jax.random.split(key)
-        st = draw(i, sub)
-        cost = Objective.env_steps(st, objective.n_steps)
-        if budget_env_steps is not None and env_steps + cost > budget_env_steps:
-            stopped = "budget"
-            break
-        objective.compile(st, ("value_and_grad",))
-        compile_s = objective.compile_s.get("value_and_grad", 0.0) - compile_before
-        t0 = time.perf_counter()
-        (loss, terms), grad = objective.value_and_grad(theta, st)
-        loss = float(loss)
-        gnorm = float(optax.tree.norm(grad))
-        new_theta, new_opt_state = update(grad, opt_state, theta)
-        jax.block_until_ready(new_theta)
-        wall += time.perf_counter() - t0
-        env_steps += cost
-        if not math.isfinite(loss):
-            if i == 0:
-                stopped = "non_finite"
-                break
-        elif loss < best:
-            if loss < best - min_delta * abs(best) or not math.isfinite(best):
-                since_best = 0
-            else:
-                since_best += 1
-            best, best_theta = loss, theta
-        else:
-            since_best += 1
-        if math.isfinite(gnorm):
-            theta, opt_state = new_theta, new_opt_state
-        h = dict(iteration=i, loss=loss, terms={k: float(v) for k, v in terms.items()}, grad_norm=gnorm,
-                 env_steps=env_steps, wall_s=wall, best=best)
-        hist.append(h)
-        if bar is not None:
-            bar.set_postfix(loss=f"{loss:.4g}", best=f"{best:.4g}", g=f"{gnorm:.2g}")
+
+    def record(h):
+        if h["iteration"] == 0 and not math.isfinite(h["loss"]):
+            return  # the run stops ("non_finite") with no history
+        e = dict(iteration=h["iteration"], loss=h["loss"], terms=h["info"]["terms"], grad_norm=h["info"]["grad_norm"],
+                 env_steps=h["env_steps"], wall_s=h["wall_s"], best=h["best_val"])
+        hist.append(e)
         if callback is not None:
-            callback(h)
-        reason = stop_reason(since_best, patience, wall, time_limit_s)
-        if reason is not None:
-            stopped = reason
-            break
-    if bar is not None:
-        bar.close()
-    res = TuneResult(params=objective.space.constrain(best_theta), theta=best_theta, best_loss=best, history=hist,
-                     stopped=stopped, compile_s=compile_s)
+            callback(e)
+
+    # "validation": the scorer reads the training loss (any non-None value turns the driver's selection and
+    # early stopping on)
+    r = run(_step_method(objective, opt, draw, first, key, theta, opt_state, scorer),
+            Problem(objective, batch_size=max(1, Objective.env_steps(first, 1)), fresh=callable(states)), x0,
+            max_iters=n_iters, budget_env_steps=budget_env_steps, time_limit_s=time_limit_s,
+            validation="training loss", val_objective=scorer, patience=patience, min_delta=min_delta,
+            progress=progress, callback=record)
+    best_theta = sp.unravel(jnp.asarray(r.x, x0.dtype))
+    res = TuneResult(params=sp.constrain(best_theta), theta=best_theta, best_loss=r.best_val, history=hist,
+                     stopped=r.stopped, compile_s=r.compile_s)
     if out_dir is not None:
         from impedax.tuning.io import save_gains
 
         out = Path(out_dir)
         res.to_json(out / "loss_curve.json")
-        save_gains(out / "best_params.json", res.params, meta=dict(best_loss=best, iterations=len(hist)))
+        save_gains(out / "best_params.json", res.params, meta=dict(best_loss=res.best_loss, iterations=len(hist)))
     return res
+
+
+class _TrainingLoss:
+    """The validation objective :func:`tune` hands :func:`run`: it scores the method's candidate (the parameters
+    before the last update) by the training loss that update measured, no rollout."""
+
+    def __init__(self):
+        self.compile_s, self.loss = {}, math.nan
+
+    def population(self, vecs, state):
+        return np.full(len(vecs), self.loss), {}
+
+
+def _step_method(objective, opt, draw, first, key, theta, opt_state, scorer) -> Method:
+    """One optax step on the ``theta`` pytree per iteration, on ``first`` and then ``draw(i, key)`` batches
+    (tune's own key stream; the driver's keys are not used)."""
+    step = jax.jit(lambda g, s, p: _update(opt, g, s, p))
+    pending = [first]
+    cost = Objective.env_steps(first, objective.n_steps)
+
+    def init(problem, x0, _):
+        return dict(theta=theta, opt=opt_state, scored=theta, key=key, i=0)
+
+    def update(problem, state, _):
+        i, k, th = state["i"], state["key"], state["theta"]
+        if pending:
+            st = pending.pop()
+        else:
+            k, sub = jax.random.split(k)
+            st = draw(i, sub)
+        objective.compile(st, ("value_and_grad",))
+        (loss, terms), grad = objective.value_and_grad(th, st)
+        scorer.loss = loss = float(loss)
+        gnorm = float(optax.tree.norm(grad))
+        new_th, new_opt = step(grad, state["opt"], th)
+        if not math.isfinite(gnorm):
+            new_th, new_opt = th, state["opt"]
+        return (dict(theta=new_th, opt=new_opt, scored=th, key=k, i=i + 1),
+                dict(loss=loss, env_steps=Objective.env_steps(st, objective.n_steps), grad_norm=gnorm,
+                     terms={n: float(v) for n, v in terms.items()}))
+
+    return Method("tune", init, update, lambda problem: cost,
+                  lambda state: objective.space.ravel(state["scored"])[None])
 
 
 def _update(opt, grad, opt_state, theta):
