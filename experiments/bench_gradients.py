@@ -2,7 +2,7 @@
 
 For each horizon T and batch B, with and without ``jax.checkpoint`` (per control step):
 
-- ``forward``: jitted loss of ``impedax.sim.rollout`` (Reach task, random targets, metrics on the fly);
+- ``forward``: jitted loss of an ``impedax.sim.rollout`` (Reach task, random targets);
 - ``grad``: jitted ``jax.value_and_grad`` of the same loss with respect to the impedance gains
   (``impedax.sim.Gains``: stiffness, damping factors, nullspace stiffness and damping), i.e. one tuning step.
 
@@ -13,8 +13,16 @@ the device's peak bytes in use after each run (a process-wide running maximum).
     python experiments/bench_gradients.py --out results/
     python experiments/bench_gradients.py --quick --out /tmp/grad   # 2 envs x 3 steps, no checkpoint
 
-Gradient options side by side (``--variants``, each ``REMAT/SOLVER_GRAD/PHYSICS``, comma-separated; the first
-is the baseline): REMAT is ``rollout(checkpoint=...)``: ``off``, ``step``, ``dots``, ``solver``, ``every:K``
+The loss is the tuning's (``impedax.tuning.tracking_loss`` of the recorded trajectories, through
+``impedax.tuning.Objective`` over the 14 gains of ``impedax.tuning.gains_space``): ``grad`` is exactly one
+tuning iteration's ``value_and_grad``.
+
+Gradient options side by side (``--variants``, each ``REMAT/SOLVER_GRAD/PHYSICS[/GRADIENT]``, comma-separated;
+the first is the baseline): GRADIENT is ``full`` (default: backpropagation through all T steps),
+``truncate:W`` (sequential truncated backpropagation, ``stop_gradient`` every W steps) or ``windows:W``
+(the same truncated gradient with the T/W windows side by side, :mod:`impedax.sim.windows`: a reverse pass W
+steps long; its forward pass is simulated twice, 2 x B x T env-steps); ``grad_cos_baseline`` is the cosine
+of each gradient with the baseline's; REMAT is ``rollout(checkpoint=...)``: ``off``, ``step``, ``dots``, ``solver``, ``every:K``
 (:mod:`impedax.sim.remat`); SOLVER_GRAD is ``MJXBackend.solver_grad``: ``full`` or ``straight_through`` (the
 constraint solver's value, the unconstrained ``qacc_smooth``'s derivative); PHYSICS is ``default``,
 ``no-limits`` (``mjDSBL_LIMIT``: the same physics while no joint limit is reached) or ``no-constraints``
@@ -71,12 +79,25 @@ def _variants(a):
         out = []
         for v in a.variants.split(","):
             parts = v.split("/")
-            if len(parts) != 3:
-                raise SystemExit(f"--variants: {v!r} is not REMAT/SOLVER_GRAD/PHYSICS")
+            if len(parts) == 3:
+                parts.append("full")
+            if len(parts) != 4 or not (parts[3] == "full" or parts[3].split(":")[0] in ("truncate", "windows")):
+                raise SystemExit(f"--variants: {v!r} is not REMAT/SOLVER_GRAD/PHYSICS[/full|truncate:W|windows:W]")
             out.append(tuple(parts))
         return out
     cks = {"both": ("off", "step"), "off": ("off",), "on": ("step",)}[a.checkpoint or ("off" if a.quick else "both")]
-    return [(ck, "full", "default") for ck in cks]
+    return [(ck, "full", "default", "full") for ck in cks]
+
+
+def _objective(env, T, ck, gradient):
+    """The tuning objective of one variant: the 14 gains, the tracking loss, T steps."""
+    import impedax.sim as sim
+    from impedax import tuning
+
+    kind, _, w = gradient.partition(":")
+    truncate = int(w) if kind in ("truncate", "windows") else None
+    return tuning.Objective(env, tuning.gains_space(sim.Gains.default()), tuning.tracking_loss(), T,
+                            truncate=truncate, checkpoint=ck, parallel=kind == "windows")
 
 
 def _env(a, solver_grad: str, physics: str):
@@ -113,10 +134,7 @@ def main():
     p.add_argument("--no-kernels", action="store_true", help="skip the kernel counts of the compiled programs")
     a = p.parse_args()
     import jax
-    import jax.numpy as jnp
     import numpy as np
-
-    import impedax.sim as sim
 
     info = bc.machine_info()
     gpu = info["backend"] == "gpu"
@@ -125,43 +143,40 @@ def main():
     repeat = a.repeat or (1 if a.quick else 3)
     variants = _variants(a)
     envs = {}
-    gains0 = sim.Gains.default()
     rows = []
     for B in batches:
         for T in horizons:
             forward_done, base = {}, None
-            for remat, solver_grad, physics in variants:
+            for remat, solver_grad, physics, gradient in variants:
                 key = (solver_grad, physics)
                 if key not in envs:
                     envs[key] = _env(a, solver_grad, physics)
                 env = envs[key]
                 state = env.reset(jax.random.PRNGKey(0), B)
                 ck = False if remat == "off" else remat
-
-                def loss(g, st, T=T, ck=ck, env=env):
-                    _, _, m = sim.rollout(env, st, params=g, n_steps=T, record=(), metrics=True, checkpoint=ck,
-                                          jit=False)
-                    return jnp.mean(m["rms_position_error"]) + 0.1 * jnp.mean(m["rms_orientation_error"])
-
-                row = dict(batch=B, horizon=T, checkpoint=remat, solver_grad=solver_grad, physics=physics)
-                todo = [("forward", jax.jit(loss)), ("grad", jax.jit(jax.value_and_grad(loss)))]
+                obj = _objective(env, T, ck, gradient)
+                theta0 = obj.space.init()
+                row = dict(batch=B, horizon=T, checkpoint=remat, solver_grad=solver_grad, physics=physics,
+                           gradient=gradient, grad_env_steps=obj.gradient_env_steps(B))
+                todo = [("forward", jax.jit(lambda th, st, o=obj: o.rollout_loss(th, st)[0])),
+                        ("grad", jax.jit(jax.value_and_grad(lambda th, st, o=obj: o.gradient_loss(th, st)[0])))]
                 if physics in forward_done:  # remat and solver_grad change only reverse mode
                     row.update(forward_done[physics])
                     todo = todo[1:]
                 for name, f in todo:
                     t0 = time.perf_counter()
-                    compiled = f.lower(gains0, state).compile()
+                    compiled = f.lower(theta0, state).compile()
                     row[f"{name}_compile_s"] = time.perf_counter() - t0
                     if not a.no_kernels:
                         kc = count_kernels(compiled.as_text())
                         row[f"{name}_kernels"] = kc["kernels"]
                         row[f"{name}_library_calls"] = kc["library_calls"]
                         row[f"{name}_while_loops"] = kc["while_loops"]
-                    out = jax.block_until_ready(compiled(gains0, state))
+                    out = jax.block_until_ready(compiled(theta0, state))
                     best = float("inf")
                     for _ in range(repeat):
                         t0 = time.perf_counter()
-                        out = jax.block_until_ready(compiled(gains0, state))
+                        out = jax.block_until_ready(compiled(theta0, state))
                         best = min(best, time.perf_counter() - t0)
                     row[f"{name}_s"] = best
                     for k, v in _mem(compiled).items():
@@ -183,6 +198,8 @@ def main():
                         row["loss_rel_diff"] = abs(row["loss"] - base[0]) / max(abs(base[0]), 1e-30)
                         row["grad_rel_diff"] = float(np.max(np.abs(gvec - base[1])) / max(np.max(np.abs(base[1])),
                                                                                              1e-30))
+                        row["grad_cos_baseline"] = float(gvec @ base[1] / max(np.linalg.norm(gvec)
+                                                                                * np.linalg.norm(base[1]), 1e-30))
                 row["grad_over_forward"] = row["grad_s"] / row["forward_s"]
                 row["goal<4x"] = "yes" if row["grad_over_forward"] < GOAL_RATIO else "no"
                 row["env_steps_per_s_forward"] = B * T / row["forward_s"]
@@ -191,10 +208,10 @@ def main():
                 bc.write_json(a.out, "gradients_partial", dict(machine=info, rows=rows, partial=True), quiet=True)
     title = (f"one tuning iteration vs forward rollout, {a.robot} Reach, solver {a.iterations}/{a.ls_iterations} "
              f"iterations, {info['device_kind']} ({info['backend']})")
-    print(bc.table(rows, ["batch", "horizon", "checkpoint", "solver_grad", "physics", "forward_s", "grad_s",
+    print(bc.table(rows, ["batch", "horizon", "checkpoint", "solver_grad", "physics", "gradient", "forward_s", "grad_s",
                           "grad_over_forward", "goal<4x", "forward_temp_MB", "grad_temp_MB", "grad_device_peak_MB",
                           "forward_compile_s", "grad_compile_s", "forward_kernels", "grad_kernels", "loss_rel_diff",
-                          "grad_rel_diff", "grad_finite"], title))
+                          "grad_rel_diff", "grad_cos_baseline", "grad_finite"], title))
     bc.write_json(a.out, "gradients", dict(machine=info, robot=a.robot, goal_ratio=GOAL_RATIO, rows=rows,
                                            iterations=a.iterations, ls_iterations=a.ls_iterations))
 

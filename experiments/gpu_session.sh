@@ -43,4 +43,16 @@ want mlp_track && part mlp_track ${TS:-540} tune_gains.py --tasks panda_track --
 want wipe_soft && part wipe_soft ${TS:-540} tune_gains.py --tasks panda_wipe --params gains $T14 --methods default,adam --soft-contact 0.3 --smooth-force
 want contact_nom && part contact_nom ${TS:-540} contact_gradients.py --horizons 50,100,200,400 --windows 0,50 --variants nominal --n-envs 64 --pairs 64
 want contact_soft && part contact_soft ${TS:-540} contact_gradients.py --horizons 50,100,200,400 --windows 0,50 --variants soft_smooth,smooth --n-envs 64 --pairs 64
+# session 5: time-parallel truncated backpropagation (impedax.sim.windows; issues 14 and 15). gradients_win: one
+# tuning iteration (value_and_grad of the tracking loss) at the issue's B = 256, T = 300: full backpropagation
+# vs the truncation windows side by side (W = 100, 50), no remat. w14_*: the tuning comparison with the windowed
+# Adam (W = 50, 32 fresh envs per step, 2 x 32 x 300 env-steps per iteration) against black-box search with 10x
+# its env-step budget; one call: PARTS="gradients_win w14_track" (~9 min), then PARTS="w14_wipe wsched_track".
+GW=${GW:-off/full/default/full,off/full/default/windows:100,off/full/default/windows:50}
+want gradients_win && part gradients_win ${GW_S:-240} bench_gradients.py --horizons 300 --batches 256 --repeat 3 --variants $GW
+W14="--n-envs 128 --grad-envs 32 --test-envs 1024 --horizon 300 --popsize 16 --budget-env-steps 2880000 --bb-factor 10 --method-time-s 25 --lr 0.2 --truncate 50 --parallel --no-checkpoint"
+want w14_track && part w14_track ${TS:-300} tune_gains.py --tasks panda_track --params gains $W14 --methods default,adam,cmaes,sep_cmaes,random
+want w14_wipe && part w14_wipe ${TS:-300} tune_gains.py --tasks panda_wipe --params gains $W14 --methods default,adam,cmaes,sep_cmaes,random
+want wsched_track && part wsched_track ${TS:-300} tune_gains.py --tasks panda_track --params schedule --knots 16 $W14 --methods default,adam,sep_cmaes,random
+want w14_iiwa && part w14_iiwa ${TS:-300} tune_gains.py --tasks iiwa_track --params gains $W14 --methods default,adam,cmaes,sep_cmaes,random
 echo total $SECONDS s

@@ -75,6 +75,9 @@ def parse(argv=None):
     p.add_argument("--method-time-s", type=float, default=45.0, help="wall-clock cap per method (0: none)")
     p.add_argument("--lr", type=float, default=0.2, help="Adam learning rate (unconstrained parameters)")
     p.add_argument("--truncate", type=int, default=100, help="truncated backprop window [steps] (0: off)")
+    p.add_argument("--parallel", action="store_true",
+                   help="time-parallel truncated backprop: the --truncate windows side by side (impedax.sim.windows;"
+                        " the same gradient, a reverse pass --truncate steps long, 2 x B x T env-steps)")
     p.add_argument("--no-checkpoint", action="store_true", help="no per-step rematerialisation")
     p.add_argument("--remat", default=None,
                    help="checkpoint option of impedax.sim.rollout for the gradient ('step', 'dots', 'solver', 'every:K')")
@@ -97,7 +100,7 @@ def parse(argv=None):
             a.budget_env_steps = 3 * a.grad_envs * a.horizon
         if a.tasks == p.get_default("tasks"):
             a.tasks = "panda_track"
-        a.truncate, a.no_checkpoint, a.method_time_s = 0, True, 0.0
+        a.truncate, a.no_checkpoint, a.method_time_s = (10 if a.parallel else 0), True, 0.0
     a.val_envs = a.val_envs or a.n_envs
     if a.budget_env_steps is None:
         a.budget_env_steps = 100 * a.grad_envs * a.horizon
@@ -167,14 +170,16 @@ def run_task(name, a, out: Path):
     horizon_s = a.horizon * env.control_dt
     space, policy = parameterise(a.params, base, horizon_s, a.knots, a.seed)
     ck = a.remat if a.remat else not a.no_checkpoint
-    obj = tuning.Objective(env, space, loss, a.horizon, policy=policy, truncate=a.truncate or None, checkpoint=ck)
+    par = bool(a.parallel and a.truncate)
+    obj = tuning.Objective(env, space, loss, a.horizon, policy=policy, truncate=a.truncate or None, checkpoint=ck,
+                           parallel=par)
     grad_obj = obj
     if name == "panda_wipe" and (a.soft_contact or a.smooth_force):
         # gradients of a softened model and/or a smoother loss; every score on the nominal model and loss
         senv = build_env(name, a.quick, soft=dict(solref_time=a.soft_contact))[0] if a.soft_contact else env
         gloss = tuning.wiping_loss(smooth=True) if a.smooth_force else loss
         grad_obj = tuning.Objective(senv, space, gloss, a.horizon, policy=policy, truncate=a.truncate or None,
-                                    checkpoint=ck)
+                                    checkpoint=ck, parallel=par)
     if a.solver_grad != "full":  # the forward values are unchanged: only the gradient programs differ
         for o in {id(obj): obj, id(grad_obj): grad_obj}.values():
             o.env.engine.solver_grad = a.solver_grad
@@ -193,7 +198,7 @@ def run_task(name, a, out: Path):
     results, runs = {}, {}
     if "default" in a.methods:
         results["default"] = dict(final_loss=float(test_losses(obj, [x0], [val], P)[0]), env_steps=0, wall_s=0.0)
-    n_iters = max(1, G // (a.grad_envs * a.horizon))
+    n_iters = max(1, G // grad_obj.gradient_env_steps(a.grad_envs))  # the learning-rate schedule's length
     for m in a.methods:
         if m == "default":
             continue
@@ -258,7 +263,8 @@ def run_task(name, a, out: Path):
               for m, r in runs.items()}
     plot_curves(f"{name} ({a.params}, {d} parameters)", curves, results.get("default", {}).get("final_loss"),
                 out / f"curves_{name}.png")
-    return dict(description=desc, params=a.params, remat=ck, solver_grad=a.solver_grad, soft_contact=a.soft_contact,
+    return dict(description=desc, params=a.params, remat=ck, solver_grad=a.solver_grad, truncate=a.truncate,
+                parallel_windows=par, soft_contact=a.soft_contact,
                 smooth_force=a.smooth_force, n_params=d, horizon=a.horizon, grad_envs=a.grad_envs,
                 n_envs=a.n_envs, test_envs=a.test_envs, budget_env_steps=G, bb_budget_env_steps=a.bb_factor * G,
                 popsize=P, compile_s={k: float(v) for k, v in {**obj.compile_s, **(
