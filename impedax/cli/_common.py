@@ -7,7 +7,7 @@ import os
 import sys
 import time
 from pathlib import Path
-from typing import Sequence
+from typing import Any, NamedTuple, Sequence
 
 from impedax.cli._args import DEFAULT_ENVS, UsageError  # noqa: F401 (re-exported for the subcommands)
 from impedax.cli._gains import gains_dict, make_gains, make_policy  # noqa: F401
@@ -237,3 +237,31 @@ def _cpu_mjx_warning(backend: str, B: int, steps: int) -> None:
     if backend == "mjx" and not _gpu_present() and B * steps > 20_000:
         _say(f"note: MJX on a CPU runs ~70 env-steps/s: {B} envs x {steps} steps may take "
              f"{B * steps / 70 / 60:.0f}+ min; use --backend mujoco, or e.g. --envs 2 --steps 100", file=sys.stderr)
+
+
+class RolloutSetup(NamedTuple):
+    """What :func:`rollout_setup` returns."""
+
+    out: Path
+    t_start: float
+    backend: str
+    B: int
+    policy: Any
+    gains: Any
+    robot: Any
+    env: Any
+
+
+def rollout_setup(args, default_envs: dict) -> RolloutSetup:
+    """The prologue of ``demo`` and ``evaluate``: JAX set up, the output folder, the start time, the backend, the
+    batch size (``--envs`` or ``default_envs[backend]``), the policy and gains (a ``--gains`` file may name a
+    schedule or MLP policy), the robot and its env, and the note on a slow MJX-on-CPU run."""
+    _setup_jax(args)
+    out = _out_dir(args)
+    t_start = time.perf_counter()
+    backend = _resolve_backend(args.backend)
+    B = args.envs or default_envs[backend]
+    policy, gains = make_policy(args)
+    robot, env = make_env(args, backend)
+    _cpu_mjx_warning(backend, B, args.steps)
+    return RolloutSetup(out, t_start, backend, B, policy, gains, robot, env)

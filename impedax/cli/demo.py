@@ -4,25 +4,17 @@ from __future__ import annotations
 
 import time
 
-from impedax.cli._common import (DEFAULT_ENVS, _cpu_mjx_warning, _hooke_line, _device_line, _out_dir, _resolve_backend, _save_config, _say,
-                                 _setup_jax, _throughput_line, gains_dict, make_env, make_gains, make_policy, metrics_table,
-                                 run_rollout, write_json)
+from impedax.cli._common import (DEFAULT_ENVS, _device_line, _hooke_line, _save_config, _say, _throughput_line,
+                                 gains_dict, metrics_table, rollout_setup, run_rollout, write_json)
 
 
 def run(args) -> int:
     """``impedax demo``: rollouts, metrics table, throughput, plots."""
-    _setup_jax(args)
-    out = _out_dir(args)
-    t_start = time.perf_counter()
+    out, t_start, backend, B, policy, gains, robot, env = rollout_setup(args, DEFAULT_ENVS)
     import jax
 
     from impedax import plotting, sim
 
-    backend = _resolve_backend(args.backend)
-    B = args.envs or DEFAULT_ENVS[backend]
-    policy, gains = make_policy(args)  # a --gains file may name a schedule or MLP policy
-    robot, env = make_env(args, backend)
-    _cpu_mjx_warning(backend, B, args.steps)
     _say(f"impedax demo: {robot.name} ({robot.n_joints} joints), task {args.task}, {B} envs x {args.steps} steps "
          f"({args.steps * env.control_dt:.2f} s at {1 / env.control_dt:.0f} Hz), backend {backend}, on {_device_line()}")
     state = env.reset(jax.random.PRNGKey(args.seed), B)

@@ -6,25 +6,17 @@ import argparse
 import json
 import time
 
-from impedax.cli._common import (_cpu_mjx_warning, _device_line, _out_dir, _resolve_backend, _save_config, _say,
-                                 _setup_jax, _throughput_line, gains_dict, make_env, make_gains, make_policy, metrics_table,
-                                 run_rollout, write_json)
+from impedax.cli._common import (_device_line, _save_config, _say, _throughput_line, gains_dict, make_gains,
+                                 metrics_table, rollout_setup, run_rollout, write_json)
 
 
 def run(args) -> int:
     """``impedax evaluate``: per-env metrics of gains on randomized envs (optionally against the defaults)."""
-    _setup_jax(args)
-    out = _out_dir(args)
-    t_start = time.perf_counter()
+    out, t_start, backend, B, policy, gains, robot, env = rollout_setup(args, {"mujoco": 256, "mjx": 4096})
     import jax
 
     from impedax import plotting, sim
 
-    backend = _resolve_backend(args.backend)
-    B = args.envs or {"mujoco": 256, "mjx": 4096}[backend]
-    policy, gains = make_policy(args)  # a --gains file may name a schedule or MLP policy
-    robot, env = make_env(args, backend)
-    _cpu_mjx_warning(backend, B, args.steps)
     _say(f"impedax evaluate: {robot.name}, task {args.task}, {B} envs x {args.steps} steps, randomization "
          f"{args.randomize}, backend {backend}, on {_device_line()}")
     runs = [("gains", policy, gains)]
