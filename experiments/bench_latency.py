@@ -148,9 +148,11 @@ def child(mode: str, calls: int, x64: bool, dynamics: bool = True) -> dict:
         diff_np = max(diff_np, float(np.max(np.abs(npc2.step(q, dq, p, o, J) - t_ix))))
         diff_rt = max(diff_rt, float(np.max(np.abs(rc.step(q, dq, p, o, J) - t_ix))))
 
-    if chain is not None:
-        chain_step = jax.jit(lambda s, q, dq, c: ix.step(cfg, s, chain.measure(q, dq), c))
-        st = [ix.init(cfg, cmd)]
+    def urdf_rows(tag: str, c):
+        """Rows ``urdf{tag}-pytree-jit`` (jit of ``chain.measure`` + ``impedax.step`` from ``q, dq``) and
+        ``urdf{tag}-realtime`` (``RealtimeController.from_chain``) for the config ``c``; returns both steppers."""
+        chain_step = jax.jit(lambda s, q, dq, cc: ix.step(c, s, chain.measure(q, dq), cc))
+        st = [ix.init(c, cmd)]
 
         def f_upytree():
             m = meas[it[0] & (K - 1)]
@@ -158,36 +160,23 @@ def child(mode: str, calls: int, x64: bool, dynamics: bool = True) -> dict:
             tau, st[0], _ = chain_step(st[0], m[0], m[1], cmd)
             return np.asarray(tau)
 
-        rows.append(dict(name="urdf-pytree-jit", **_timed(f_upytree, calls)))
-        rcc = RealtimeController.from_chain(chain, cfg, cmd)
+        rows.append(dict(name=f"urdf{tag}-pytree-jit", **_timed(f_upytree, calls)))
+        rcc = RealtimeController.from_chain(chain, c, cmd)
 
         def f_urt():
             m = meas[it[0] & (K - 1)]
             it[0] += 1
             return rcc.step_joints(m[0], m[1])
 
-        rows.append(dict(name="urdf-realtime", **_timed(f_urt, calls)))
+        rows.append(dict(name=f"urdf{tag}-realtime", **_timed(f_urt, calls)))
+        return chain_step, rcc
+
+    if chain is not None:
+        urdf_rows("", cfg)
     diff_dyn = None
     if chain is not None and dynamics and chain.has_inertials:
         cfg_dyn = cfg.replace(nullspace="dynamic", compensate_bias=True)
-        dyn_step = jax.jit(lambda s, q, dq, c: ix.step(cfg_dyn, s, chain.measure(q, dq), c))
-        st = [ix.init(cfg_dyn, cmd)]
-
-        def f_dpytree():
-            m = meas[it[0] & (K - 1)]
-            it[0] += 1
-            tau, st[0], _ = dyn_step(st[0], m[0], m[1], cmd)
-            return np.asarray(tau)
-
-        rows.append(dict(name="urdf-dyn-pytree-jit", **_timed(f_dpytree, calls)))
-        rcd = RealtimeController.from_chain(chain, cfg_dyn, cmd)
-
-        def f_drt():
-            m = meas[it[0] & (K - 1)]
-            it[0] += 1
-            return rcd.step_joints(m[0], m[1])
-
-        rows.append(dict(name="urdf-dyn-realtime", **_timed(f_drt, calls)))
+        dyn_step, rcd = urdf_rows("-dyn", cfg_dyn)
         mb = jax.jit(lambda q, dq: (lambda m: (m.mass_matrix, m.bias))(chain.measure(q, dq)))
         full = [meas[i] + tuple(np.asarray(x, dtype) for x in mb(meas[i][0], meas[i][1])) for i in range(K)]
         rcf = RealtimeController(cfg_dyn, cmd)
