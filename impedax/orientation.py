@@ -27,11 +27,11 @@ def conjugate(q):
     return q * jnp.array([1.0, -1.0, -1.0, -1.0], dtype=q.dtype)
 
 
-def multiply(a, b):
-    """Hamilton product ``a * b`` (rotation b first, then a)."""
-    aw, ax, ay, az = jnp.moveaxis(a, -1, 0)
-    bw, bx, by, bz = jnp.moveaxis(b, -1, 0)
-    return jnp.stack([
+def _multiply(a, b, xp):
+    """Hamilton product in the array module ``xp`` (``jnp`` or ``np``: the same operations, no tracing for NumPy)."""
+    aw, ax, ay, az = xp.moveaxis(a, -1, 0)
+    bw, bx, by, bz = xp.moveaxis(b, -1, 0)
+    return xp.stack([
         aw * bw - ax * bx - ay * by - az * bz,
         aw * bx + ax * bw + ay * bz - az * by,
         aw * by - ax * bz + ay * bw + az * bx,
@@ -39,14 +39,24 @@ def multiply(a, b):
     ], axis=-1)
 
 
+def _unit_to_matrix(q, xp):
+    """Rotation matrix (..., 3, 3) of unit quaternions in the array module ``xp`` (``jnp`` or ``np``)."""
+    w, x, y, z = xp.moveaxis(q, -1, 0)
+    return xp.stack([
+        xp.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+        xp.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
+        xp.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
+    ], -2)
+
+
+def multiply(a, b):
+    """Hamilton product ``a * b`` (rotation b first, then a)."""
+    return _multiply(a, b, jnp)
+
+
 def to_matrix(q):
     """Rotation matrix (..., 3, 3) of a quaternion of any non-zero scale."""
-    w, x, y, z = jnp.moveaxis(normalize(q), -1, 0)
-    return jnp.stack([
-        jnp.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
-        jnp.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
-        jnp.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
-    ], -2)
+    return _unit_to_matrix(normalize(q), jnp)
 
 
 def rotate(q, v):
@@ -141,14 +151,7 @@ def from_matrix(r):
 
 def multiply_np(a, b):
     """Hamilton product ``a * b`` of (w, x, y, z) quaternions, NumPy float64 (MuJoCo's ``mju_mulQuat``)."""
-    aw, ax, ay, az = np.moveaxis(np.asarray(a, np.float64), -1, 0)
-    bw, bx, by, bz = np.moveaxis(np.asarray(b, np.float64), -1, 0)
-    return np.stack([
-        aw * bw - ax * bx - ay * by - az * bz,
-        aw * bx + ax * bw + ay * bz - az * by,
-        aw * by - ax * bz + ay * bw + az * bx,
-        aw * bz + ax * by - ay * bx + az * bw,
-    ], axis=-1)
+    return _multiply(np.asarray(a, np.float64), np.asarray(b, np.float64), np)
 
 
 def conjugate_np(q):
@@ -161,12 +164,7 @@ def to_matrix_np(q):
     norm = np.linalg.norm(q, axis=-1, keepdims=True)
     if np.any(norm == 0) or not np.all(np.isfinite(norm)):
         raise ValueError("to_matrix_np: zero or non-finite quaternion")
-    w, x, y, z = np.moveaxis(q / norm, -1, 0)
-    return np.stack([
-        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
-        np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
-        np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
-    ], -2)
+    return _unit_to_matrix(q / norm, np)
 
 
 def from_matrix_np(r):
