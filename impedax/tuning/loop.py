@@ -18,7 +18,7 @@ import optax
 from impedax.tuning.driver import run
 from impedax.tuning.methods import Method
 from impedax.tuning.objective import Objective
-from impedax.tuning.problem import Problem
+from impedax.tuning.problem import Problem, gradient_env_steps
 
 Array = Any
 
@@ -163,7 +163,7 @@ def _step_method(objective, opt, draw, first, key, theta, opt_state, scorer) -> 
     (tune's own key stream; the driver's keys are not used)."""
     step = jax.jit(lambda g, s, p: _update(opt, g, s, p))
     pending = [first]
-    cost = Objective.env_steps(first, objective.n_steps)
+    cost = gradient_env_steps(objective, first.time.shape[0])
 
     def init(problem, x0, _):
         return dict(theta=theta, opt=opt_state, scored=theta, key=key, i=0)
@@ -183,7 +183,7 @@ def _step_method(objective, opt, draw, first, key, theta, opt_state, scorer) -> 
         if not math.isfinite(gnorm):
             new_th, new_opt = th, state["opt"]
         return (dict(theta=new_th, opt=new_opt, scored=th, key=k, i=i + 1),
-                dict(loss=loss, env_steps=Objective.env_steps(st, objective.n_steps), grad_norm=gnorm,
+                dict(loss=loss, env_steps=gradient_env_steps(objective, st.time.shape[0]), grad_norm=gnorm,
                      terms={n: float(v) for n, v in terms.items()}))
 
     return Method("tune", init, update, lambda problem: cost,

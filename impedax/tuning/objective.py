@@ -140,8 +140,11 @@ class Objective:
 
     def gradient_loss(self, theta, state):
         """:meth:`rollout_loss` as the gradient programs compute it: the same value; with ``parallel`` the
-        truncation windows side by side (what :meth:`value_and_grad` differentiates)."""
-        return self._loss(theta, state, windowed=self.parallel)
+        truncation windows side by side (what :meth:`value_and_grad` differentiates); otherwise
+        :meth:`rollout_loss` itself (which subclasses may override)."""
+        if getattr(self, "parallel", False):
+            return self._loss(theta, state, windowed=True)
+        return self.rollout_loss(theta, state)
 
     def _loss(self, theta, state, windowed):
         params = self.space.constrain(theta)
@@ -227,4 +230,4 @@ class Objective:
     def gradient_env_steps(self, n_envs: int) -> int:
         """Simulated env-steps of one gradient of ``n_envs`` envs: B x T, twice that with ``parallel`` (the
         gradient-free pass that finds the windows' start states, then the windows)."""
-        return int(n_envs) * self.n_steps * (2 if self.parallel else 1)
+        return int(n_envs) * self.n_steps * (2 if getattr(self, "parallel", False) else 1)

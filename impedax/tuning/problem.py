@@ -18,6 +18,14 @@ import jax.numpy as jnp
 from impedax.tuning.objective import Objective
 
 
+def gradient_env_steps(objective, n_envs: int) -> int:
+    """Simulated env-steps of one gradient of ``objective`` over ``n_envs`` envs:
+    :meth:`Objective.gradient_env_steps` (2 x B x T with time-parallel windows), or B x T for objectives
+    without it (user objectives that only have ``n_steps``)."""
+    f = getattr(objective, "gradient_env_steps", None)
+    return int(f(n_envs)) if f is not None else int(n_envs) * int(objective.n_steps)
+
+
 class Problem:
     """An objective, a training batch size and how batches are drawn.
 
@@ -55,8 +63,8 @@ class Problem:
         return int(n_envs) * self.objective.n_steps
 
     def gradient_env_steps(self, n_envs: int) -> int:
-        """Simulated env-steps of one gradient of ``n_envs`` envs (:meth:`Objective.gradient_env_steps`)."""
-        return self.objective.gradient_env_steps(n_envs)
+        """Simulated env-steps of one gradient of ``n_envs`` envs (:func:`gradient_env_steps`)."""
+        return gradient_env_steps(self.objective, n_envs)
 
     def _reset(self, key, n, randomization=None):
         env = self.objective.env
