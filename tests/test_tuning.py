@@ -5,6 +5,7 @@ MJX on a 2-core CPU compiles a differentiable rollout in ~1 min: the MJX tests s
 (a module fixture: 1 env, 20 control steps, a free-space and an in-contact state of the same shapes).
 """
 
+import dataclasses
 import json
 import math
 from typing import NamedTuple
@@ -299,6 +300,27 @@ def test_driver_budget_history_validation_and_snapshots():
     assert res.stopped == "time" and len(res.history) == 1 and np.isnan(res.best_val)
     with pytest.raises(ValueError, match="budget"):
         tuning.run(tuning.methods.gradient(), prob)
+
+
+def test_driver_warmup_is_timed_apart_and_leaves_the_run_unchanged():
+    obj = _NoisyQuadratic()
+    prob = tuning.Problem(obj, batch_size=8)
+    val = obj.env.reset(jax.random.PRNGKey(99), 64)
+    kw = dict(max_iters=5, validation=val, key=jax.random.PRNGKey(3))
+    calls = []
+    base = tuning.methods.gradient(optax.adam(0.1))
+    counted = dataclasses.replace(base, update=lambda p, s, k: (calls.append(1), base.update(p, s, k))[1])
+    a = tuning.run(counted, prob, **kw)
+    assert len(calls) == 5 and a.warmup_s == 0.0
+    b = tuning.run(counted, prob, warmup=True, **kw)
+    assert len(calls) == 5 + 6 and b.warmup_s > 0  # one discarded update first
+    np.testing.assert_array_equal([h["loss"] for h in a.history], [h["loss"] for h in b.history])
+    np.testing.assert_array_equal(a.x, b.x)
+    assert a.env_steps == b.env_steps and a.best_val == b.best_val
+    calls.clear()  # a method whose update mutates its state: the warm-up only draws a batch
+    c = tuning.run(dataclasses.replace(counted, pure=False), prob, warmup=True, **kw)
+    assert len(calls) == 5 and c.warmup_s > 0
+    assert not tuning.blackbox.bo().pure and tuning.blackbox.cmaes(4).pure and tuning.methods.many(2).pure
 
 
 def test_many_learners_return_all_and_the_best_by_validation():

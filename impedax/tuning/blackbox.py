@@ -153,4 +153,4 @@ def bo(box: float = 6.0, n_init: int = 5, pad_to: int = 0, seed: int = 0, name: 
         return new, dict(loss=loss, env_steps=problem.env_steps(st.time.shape[0]))
 
     return Method(name, init, update, lambda p: p.env_steps(p.batch_size),
-                  lambda s: jnp.asarray(s["best_x"], jnp.result_type(float))[None])
+                  lambda s: jnp.asarray(s["best_x"], jnp.result_type(float))[None], pure=False)

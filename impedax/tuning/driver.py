@@ -10,6 +10,9 @@ batch, a history with the env-steps and wall-clock of every iteration, and the o
 Wall-clock: every iteration is timed with ``perf_counter`` around ``update`` (results blocked on), minus the
 compile time the objective spent inside it (:attr:`Objective.compile_s`); validation rollouts are timed
 apart (``eval_s``) and not charged to the method. Env-steps count the method's training rollouts only.
+``warmup=True`` runs one update first and throws it away (its own key: the run itself is unchanged), so
+that one-time costs that are not the objective's compile (the method's own jitted steps, the first draw of
+envs at a new batch size, the first execution of each program) are timed apart too (``warmup_s``).
 """
 
 from __future__ import annotations
@@ -46,7 +49,8 @@ class RunResult:
       snapshots: ``(env_steps, wall_s, x, val)`` whenever the best validation loss improved (the best-so-far
         answer at any budget: for comparisons at equal env-steps or equal wall-clock).
       stopped: "iterations", "budget", "time", "early_stop" or "non_finite".
-      compile_s: compile time spent during the run [s]; eval_s: validation time [s].
+      compile_s: compile time spent during the run [s]; eval_s: validation time [s]; warmup_s: the warm-up
+        update's time, compile excluded [s] (0 without ``warmup``).
     """
 
     method: str
@@ -60,6 +64,7 @@ class RunResult:
     stopped: str
     compile_s: float
     eval_s: float
+    warmup_s: float = 0.0
 
     @property
     def env_steps(self) -> int:
@@ -87,7 +92,7 @@ class RunResult:
         from impedax.tuning.io import params_to_json
 
         out = dict(method=self.method, best_val=self.best_val, stopped=self.stopped, compile_s=self.compile_s,
-                   eval_s=self.eval_s, env_steps=self.env_steps, wall_s=self.wall_s,
+                   eval_s=self.eval_s, warmup_s=self.warmup_s, env_steps=self.env_steps, wall_s=self.wall_s,
                    best_params=params_to_json(self.params), final_val=list(map(float, self.final_val)),
                    history=self.history)
         Path(path).parent.mkdir(parents=True, exist_ok=True)
@@ -111,7 +116,8 @@ def run(method: Method, problem: Problem, x0=None, *, budget_env_steps: Optional
         time_limit_s: Optional[float] = None, max_iters: Optional[int] = None, validation=None,
         eval_every: int = 1, patience: Optional[int] = None, min_delta: float = 1e-3, key=None,
         progress: bool = False, callback: Optional[Callable[[dict], Any]] = None,
-        out_dir: Optional[Union[str, Path]] = None, val_pad: int = 0, val_objective=None) -> RunResult:
+        out_dir: Optional[Union[str, Path]] = None, val_pad: int = 0, val_objective=None,
+        warmup: bool = False) -> RunResult:
     """Run ``method`` on ``problem`` until a budget, a time limit, ``max_iters`` or early stopping.
 
     Args:
@@ -130,6 +136,9 @@ def run(method: Method, problem: Problem, x0=None, *, budget_env_steps: Optional
       out_dir: write ``run.json`` (history, best parameters) and ``best_params.json`` (``save_gains``).
       val_pad: score the answers through a population program of this many candidates (padded), e.g. the
         population size of the black-box methods, so every method shares one compiled validation program.
+      warmup: before the timed iterations, one update with its own key whose result is discarded (methods
+        that are not ``pure``: one draw of the training batch instead); its time is ``warmup_s``, its
+        env-steps are not counted, the run that follows is the same as without it.
     """
     if budget_env_steps is None and time_limit_s is None and max_iters is None:
         raise ValueError("give budget_env_steps, time_limit_s or max_iters")
@@ -145,6 +154,15 @@ def run(method: Method, problem: Problem, x0=None, *, budget_env_steps: Optional
     best_val, best_x, since, stopped = math.inf, np.asarray(x0, float), 0, "iterations"
     final_val = np.full(1, np.nan)
     env_steps, wall, eval_s, compile0, vcompile0 = 0, 0.0, 0.0, _compile_total(obj), _compile_total(vobj)
+    warmup_s = 0.0
+    if warmup:
+        wkey = jax.random.fold_in(key, 0x7FFFFFFF)  # not from the run's key stream: the run is unchanged
+        c0, t0 = _compile_total(obj), time.perf_counter()
+        if method.pure:
+            jax.block_until_ready(method.update(problem, state, wkey)[0])
+        else:
+            jax.block_until_ready(problem.draw(wkey))
+        warmup_s = time.perf_counter() - t0 - (_compile_total(obj) - c0)
     bar = None
     if progress:
         from tqdm.auto import tqdm
@@ -213,7 +231,7 @@ def run(method: Method, problem: Problem, x0=None, *, budget_env_steps: Optional
     res = RunResult(method=method.name, x=best_x, params=sp.constrain(sp.unravel(jnp.asarray(best_x))),
                     best_val=best_val, final_x=final_x, final_val=final_val, history=hist, snapshots=snaps,
                     stopped=stopped, compile_s=_compile_total(obj) - compile0 + (
-                        0.0 if vobj is obj else _compile_total(vobj) - vcompile0), eval_s=eval_s)
+                        0.0 if vobj is obj else _compile_total(vobj) - vcompile0), eval_s=eval_s, warmup_s=warmup_s)
     if out_dir is not None:
         from impedax.tuning.io import save_gains
 

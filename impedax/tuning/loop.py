@@ -187,7 +187,7 @@ def _step_method(objective, opt, draw, first, key, theta, opt_state, scorer) -> 
                      terms={n: float(v) for n, v in terms.items()}))
 
     return Method("tune", init, update, lambda problem: cost,
-                  lambda state: objective.space.ravel(state["scored"])[None])
+                  lambda state: objective.space.ravel(state["scored"])[None], pure=False)
 
 
 def _update(opt, grad, opt_state, theta):

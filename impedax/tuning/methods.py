@@ -9,7 +9,8 @@ parameters) of a :class:`~impedax.tuning.problem.Problem`:
   ``env_steps`` (simulated env-steps it cost: forward rollouts, B x T per rollout);
 - ``cost(problem) -> int``: the env-steps one ``update`` will cost (for the driver's budget);
 - ``candidates(state) -> (K, d)``: the method's current answer(s), K = 1 but for :func:`many`: what the
-  driver scores on the validation batch.
+  driver scores on the validation batch;
+- ``pure``: ``update`` returns its new state without mutating the old one (False for BO's optimizer object).
 
 :func:`impedax.tuning.driver.run` runs any method (budget, time limit, early stopping, history).
 This module holds the gradient methods; :mod:`impedax.tuning.blackbox` the black-box ones.
@@ -35,6 +36,9 @@ class Method:
     update: Callable
     cost: Callable
     candidates: Callable
+    #: ``update`` has no side effects (its state is returned, not mutated): the driver may run one update
+    #: and discard it as a warm-up (:func:`impedax.tuning.driver.run`, ``warmup=True``)
+    pure: bool = True
 
 
 def _clean(g):
