@@ -20,7 +20,8 @@ Methods (``--methods``):
 
 Budgets: gradient methods get ``--budget-env-steps`` (``many``: K times it); black-box methods
 ``--bb-factor`` (>= 10) times as many; every method is also capped at ``--method-time-s`` of wall-clock
-(compile and validation excluded, compile times reported apart). Equal-budget comparisons are read from the
+(compile, validation and one discarded warm-up update excluded, compile and warm-up times reported apart:
+``tuning.run(warmup=True)``; ``--no-warmup`` charges the first iteration's one-time costs). Equal-budget comparisons are read from the
 runs themselves: each black-box method's best answer within the gradient method's env-steps and within its
 wall-clock (``at_grad_env_steps``, ``at_grad_wall``), both scored on the test set.
 
@@ -87,6 +88,9 @@ def parse(argv=None):
                    help="wipe: solref time constant [s] of the pad in the differentiated model only (0: off)")
     p.add_argument("--smooth-force", action="store_true",
                    help="wipe: the gradient methods differentiate the low-passed force loss (force_smooth)")
+    p.add_argument("--no-warmup", action="store_true",
+                   help="charge each method's first-iteration one-time costs to its wall-clock (default: one "
+                        "discarded warm-up update per method, timed apart as warmup_s)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default="out/tune_gains")
     p.add_argument("--quick", action="store_true", help="tiny sizes for a CPU check of the pipeline")
@@ -213,15 +217,16 @@ def run_task(name, a, out: Path):
         t0 = time.perf_counter()
         r = tuning.run(meth, prob, x0, budget_env_steps=budget, time_limit_s=a.method_time_s or None,
                        max_iters=a.bo_max_evals if m == "bo" else None, validation=val, val_pad=P,
-                       val_objective=obj, key=jax.random.PRNGKey(a.seed + 7))
+                       val_objective=obj, key=jax.random.PRNGKey(a.seed + 7), warmup=not a.no_warmup)
         runs[m] = r
         results[m] = dict(final_loss=r.best_val, env_steps=r.env_steps, wall_s=r.wall_s, stopped=r.stopped,
-                          iterations=len(r.history), compile_s=r.compile_s, eval_s=r.eval_s,
+                          iterations=len(r.history), compile_s=r.compile_s, eval_s=r.eval_s, warmup_s=r.warmup_s,
                           total_s=time.perf_counter() - t0)
         if m == "many":
             results[m]["learner_val"] = list(map(float, r.final_val))
         print(f"  {m:9s} val {r.best_val:.5g} after {r.env_steps:.3g} env-steps, {r.wall_s:.1f} s "
-              f"({len(r.history)} it, {r.stopped}; compile {r.compile_s:.1f} s)", flush=True)
+              f"({len(r.history)} it, {r.stopped}; compile {r.compile_s:.1f} s, warm-up {r.warmup_s:.1f} s)",
+              flush=True)
 
     # targets and equal-budget reads (from the runs' snapshots: the best answer within a budget)
     bb = [m for m in BLACKBOX if m in runs]

@@ -169,6 +169,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "generation), --iterations iterations, the answer chosen on a validation batch")
     t.add_argument("--truncate", type=_positive_int, default=None, help="truncated BPTT every k steps")
     t.add_argument("--checkpoint", action="store_true", help="jax.checkpoint each step (bounded memory)")
+    t.add_argument("--parallel", action="store_true",
+                   help="with --truncate: the truncation windows side by side (the same gradient, a reverse pass "
+                        "--truncate steps long; 2 x envs x steps env-steps per gradient)")
     t.add_argument("--patience", type=_positive_int, default=None, help="early stop after this many iterations "
                    "without a 0.1%% improvement")
     t.add_argument("--eval-envs", type=int, default=16,

@@ -50,6 +50,10 @@ def run_tune(args) -> int:
                          "not differentiable")
     if args.eval_envs < 0:
         raise UsageError(f"--eval-envs must be >= 0, got {args.eval_envs}")
+    if args.parallel and not args.truncate:
+        raise UsageError("--parallel needs --truncate K (the window length in steps)")
+    if args.parallel and args.steps % args.truncate:
+        raise UsageError(f"--parallel: --truncate {args.truncate} must divide --steps {args.steps}")
     _setup_jax(args)
     out = _out_dir(args)
     t_start = time.perf_counter()
@@ -75,7 +79,8 @@ def run_tune(args) -> int:
     zero_axes = (2,) if args.task == "wipe" else ()
     space = tuning.gains_space(initial=gains0, zero_stiffness_axes=zero_axes)
     loss = task.loss()  # the task's own tuning loss
-    obj = tuning.Objective(env, space, loss, n_steps=args.steps, truncate=args.truncate, checkpoint=args.checkpoint)
+    obj = tuning.Objective(env, space, loss, n_steps=args.steps, truncate=args.truncate, checkpoint=args.checkpoint,
+                           parallel=args.parallel)
     opt = {"adam": optax.adam, "sgd": optax.sgd, "adamw": optax.adamw}[args.optimizer](args.lr)
     _say(f"impedax tune: {robot.name}, task {args.task}, {B} envs x {args.steps} steps per iteration, "
          f"{args.iterations} iterations of {args.optimizer}(lr={args.lr}), randomization {args.randomize}, "
