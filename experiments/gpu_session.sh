@@ -47,7 +47,7 @@ want contact_soft && part contact_soft ${TS:-540} contact_gradients.py --horizon
 # tuning iteration (value_and_grad of the tracking loss) at the B = 256, T = 300: full backpropagation
 # vs the truncation windows side by side (W = 100, 50), no remat. w14_*: the tuning comparison with the windowed
 # Adam (W = 50, 32 fresh envs per step, 2 x 32 x 300 env-steps per iteration) against black-box search with 10x
-# its env-step budget; one call: PARTS="gradients_win w14_track" (~9 min), then PARTS="w14_wipe wsched_track".
+# its env-step budget; one part per call (session 5: 200-270 s each on an H200).
 GW=${GW:-off/full/default/full,off/full/default/windows:100,off/full/default/windows:50}
 want gradients_win && part gradients_win ${GW_S:-240} bench_gradients.py --horizons 300 --batches 256 --repeat 3 --variants $GW
 W14="--n-envs 128 --grad-envs 32 --test-envs 1024 --horizon 300 --popsize 16 --budget-env-steps 2880000 --bb-factor 10 --method-time-s 25 --lr 0.2 --truncate 50 --parallel --no-checkpoint"
@@ -55,4 +55,8 @@ want w14_track && part w14_track ${TS:-300} tune_gains.py --tasks panda_track --
 want w14_wipe && part w14_wipe ${TS:-300} tune_gains.py --tasks panda_wipe --params gains $W14 --methods default,adam,cmaes,sep_cmaes,random
 want wsched_track && part wsched_track ${TS:-300} tune_gains.py --tasks panda_track --params schedule --knots 16 $W14 --methods default,adam,sep_cmaes,random
 want w14_iiwa && part w14_iiwa ${TS:-300} tune_gains.py --tasks iiwa_track --params gains $W14 --methods default,adam,cmaes,sep_cmaes,random
+# next (session 5 ran w14_track, gradients_win, wsched_track; w14_wipe was cut at 270 s after adam + cmaes):
+# PARTS="w14_wipe" TS=420, then "wsched_wipe w14_iiwa", then "wmany_track" (8 windowed learners in one program)
+want wsched_wipe && part wsched_wipe ${TS:-360} tune_gains.py --tasks panda_wipe --params schedule --knots 16 $W14 --methods default,adam,sep_cmaes,random
+want wmany_track && part wmany_track ${TS:-360} tune_gains.py --tasks panda_track --params gains $W14 --learners 8 --methods default,many,cmaes
 echo total $SECONDS s
