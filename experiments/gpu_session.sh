@@ -56,7 +56,9 @@ want w14_wipe && part w14_wipe ${TS:-300} tune_gains.py --tasks panda_wipe --par
 want wsched_track && part wsched_track ${TS:-300} tune_gains.py --tasks panda_track --params schedule --knots 16 $W14 --methods default,adam,sep_cmaes,random
 want w14_iiwa && part w14_iiwa ${TS:-300} tune_gains.py --tasks iiwa_track --params gains $W14 --methods default,adam,cmaes,sep_cmaes,random
 # next (session 5 ran w14_track, gradients_win, wsched_track; w14_wipe was cut at 270 s after adam + cmaes):
-# PARTS="w14_wipe" TS=420, then "wsched_wipe w14_iiwa", then "wmany_track" (8 windowed learners in one program)
+# PARTS="w14_wipe" TS=420, then "wsched_wipe w14_iiwa", then "wsoft_wipe" (softened pad + low-passed force in the
+# differentiated model only), "wmany_track" (8 windowed learners in one program)
 want wsched_wipe && part wsched_wipe ${TS:-360} tune_gains.py --tasks panda_wipe --params schedule --knots 16 $W14 --methods default,adam,sep_cmaes,random
+want wsoft_wipe && part wsoft_wipe ${TS:-360} tune_gains.py --tasks panda_wipe --params gains $W14 --methods default,adam --soft-contact 0.3 --smooth-force
 want wmany_track && part wmany_track ${TS:-360} tune_gains.py --tasks panda_track --params gains $W14 --learners 8 --methods default,many,cmaes
 echo total $SECONDS s
