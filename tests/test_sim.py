@@ -434,3 +434,34 @@ def test_task_registry():
     w = tasks.get("panda_wipe")
     assert w.load_robot().scene_info["tool_geom"] == "tool_tip" and w.make_task().speed == 0.1
     assert w.gains_space().size > 0 and set(w.loss().weights) >= {"force", "tracking"}
+
+
+@pytest.mark.parametrize("backend", ["mujoco", "mjx"])
+def test_reset_follows_a_replaced_home_and_task(panda, backend):
+    """reset caches its traced part per task/config/home: replacing ``env.home`` (or changing it in place) or
+    ``env.task`` must give exactly what a fresh env built with them gives."""
+    from impedax.sim.tasks import HomePose
+
+    def leaves(st):
+        return [np.asarray(x) for x in jax.tree_util.tree_leaves(st)]
+
+    def same(a, b):
+        return all(x.dtype == y.dtype and x.shape == y.shape and x.tobytes() == y.tobytes()
+                   for x, y in zip(leaves(a), leaves(b)))
+
+    rnd = Randomization(q_noise=0.05)
+    env = Env(panda, task=Reach(), backend=backend, randomization=rnd)
+    key = jax.random.PRNGKey(3)
+    before = env.reset(key, 3)
+    h = env.home
+    home = HomePose(q=h.q + 0.1, position=h.position + 0.02, orientation=h.orientation[:, [0, 2, 1, 3]])
+    env.home = home
+    moved = env.reset(key, 3)
+    assert not same(before, moved)
+    assert same(moved, Env(panda, task=Reach(), backend=backend, randomization=rnd, home=home).reset(key, 3))
+    env.home.position[:] += 0.01  # in place
+    assert same(env.reset(key, 3), Env(panda, task=Reach(), backend=backend, randomization=rnd,
+                                       home=home).reset(key, 3))
+    env.task = Reach(offset=(0.2, 0.0, 0.0)).bind(env)
+    assert same(env.reset(key, 3), Env(panda, task=Reach(offset=(0.2, 0.0, 0.0)), backend=backend,
+                                       randomization=rnd, home=home).reset(key, 3))

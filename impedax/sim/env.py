@@ -20,9 +20,11 @@ from __future__ import annotations
 
 import copy
 import functools
+import threading
 from typing import Any, Callable, Optional
 
 import jax
+import jax.extend
 import jax.numpy as jnp
 import mujoco
 import numpy as np
@@ -35,11 +37,44 @@ from impedax.sim.backend import flange_xfrc as _flange_xfrc
 from impedax.sim.policies import Gains, Observation, impedance_policy
 from impedax.sim.state import ModelParams, PhysicsState, Randomization, SimState
 from impedax.sim.tasks import HomePose, Hold, Task
+from impedax.validation import validate
 
 Array = Any
 Policy = Callable[[Observation, Any, Any], ix.Command]
 
 __all__ = ["Env", "Randomization", "ModelParams", "PhysicsState", "SimState"]
+
+_SCRATCH_LOCK = threading.Lock()  # the envs' scratch MjData (measure_at, reset)
+_split4 = jax.jit(lambda key: tuple(jax.random.split(key, 4)))  # reset's four keys in one dispatch
+
+
+def _home_signature(home):
+    """What a cached reset depends on in ``home``: its fields' dtypes, shapes and bytes."""
+    fields = vars(home) if hasattr(home, "__dict__") else {}
+    return tuple((k, np.asarray(v).dtype.str, np.shape(v), np.asarray(v).tobytes())
+                 for k, v in sorted(fields.items()))
+
+
+class _Replay:
+    """``fn`` traced once per argument signature (``make_jaxpr``, cached) and replayed eagerly: the same
+    primitives dispatched one by one as calling ``fn`` eagerly would, so bitwise the same results (a ``jit``
+    would let XLA fuse them, e.g. ``a * b + c`` into an FMA, changing the rounding), without re-tracing
+    ``fn`` (and its ``vmap`` s) on every call."""
+
+    def __init__(self, fn):
+        self.fn, self._cache = fn, {}
+
+    def __call__(self, *args):
+        flat, tree = jax.tree_util.tree_flatten(args)
+        flat = [x if isinstance(x, jax.Array) else jnp.asarray(x) for x in flat]
+        sig = (tree, tuple((x.shape, x.dtype, x.weak_type) for x in flat))
+        hit = self._cache.get(sig)
+        if hit is None:
+            closed, out_shape = jax.make_jaxpr(lambda *f: self.fn(*jax.tree_util.tree_unflatten(tree, f)),
+                                               return_shape=True)(*flat)
+            hit = self._cache[sig] = (jax.extend.core.jaxpr_as_fun(closed), jax.tree_util.tree_structure(out_shape))
+        run, out_tree = hit
+        return jax.tree_util.tree_unflatten(out_tree, run(*flat))
 
 
 class Env:
@@ -159,13 +194,51 @@ class Env:
 
     def measure_at(self, qpos: np.ndarray, qvel: Optional[np.ndarray] = None) -> list:
         """Per arm :func:`impedax.measure.measure_mujoco` (numpy) of the env's model at ``qpos`` (nq,)
-        after ``mj_forward``: host-side set-up (home pose, reset, task references), not the loop's path."""
-        d = mujoco.MjData(self.model)
-        d.qpos[:] = qpos
-        if qvel is not None:
-            d.qvel[:] = qvel
-        mujoco.mj_forward(self.model, d)
-        return [measure_mujoco(self.model, d, a) for a in self.arms]
+        after ``mj_forward``: host-side set-up (home pose, reset, task references), not the loop's path.
+
+        Runs on a scratch ``MjData`` of the env (``mj_resetData`` first: what a fresh one would give)."""
+        with _SCRATCH_LOCK:
+            d = self._scratch_data()
+            mujoco.mj_resetData(self.model, d)
+            d.qpos[:] = qpos
+            if qvel is not None:
+                d.qvel[:] = qvel
+            mujoco.mj_forward(self.model, d)
+            return [measure_mujoco(self.model, d, a) for a in self.arms]
+
+    def _scratch_data(self) -> mujoco.MjData:
+        """The env's scratch ``MjData`` of :attr:`model` (a new one if the model was replaced)."""
+        s = self.__dict__.get("_scratch")
+        if s is None or s[0] is not self.model:
+            s = self._scratch = (self.model, mujoco.MjData(self.model))
+        return s[1]
+
+    def _measure_poses(self, qpos: np.ndarray):
+        """(q (B, A, n), position (B, A, 3), orientation (B, A, 4)) of :func:`impedax.measure.measure_mujoco`
+        at each row of ``qpos`` (B, nq), float64, bitwise the same: ``mj_kinematics`` (the first stage of
+        ``mj_forward``; these fields depend on nothing else) on the scratch data, then its arithmetic
+        vectorised over the batch (the same NumPy operations: element-wise products and per-env matmuls)."""
+        m, arms = self.model, self.arms
+        B = qpos.shape[0]
+        xpos, xmat = np.empty((B, m.nbody, 3)), np.empty((B, m.nbody, 9))
+        xquat, site_xpos = np.empty((B, m.nbody, 4)), np.empty((B, m.nsite, 3))
+        with _SCRATCH_LOCK:
+            d = self._scratch_data()
+            mujoco.mj_resetData(m, d)
+            for b in range(B):
+                d.qpos[:] = qpos[b]
+                mujoco.mj_kinematics(m, d)
+                xpos[b], xmat[b], xquat[b], site_xpos[b] = d.xpos, d.xmat, d.xquat, d.site_xpos
+        q, pos, quat = [], [], []
+        for a in arms:
+            site, base = int(a.site_id), int(a.base_body_id)
+            rot_t = np.swapaxes(xmat[:, base].reshape(B, 3, 3), -1, -2)
+            pos.append(np.matmul(rot_t, (site_xpos[:, site] - xpos[:, base])[..., None])[..., 0])
+            q_site = ori.multiply_np(xquat[:, m.site_bodyid[site]], m.site_quat[site])
+            base_conj = np.asarray(xquat[:, base], dtype=float) * np.array([1.0, -1.0, -1.0, -1.0])
+            quat.append(ori.multiply_np(base_conj, q_site))
+            q.append(np.array(qpos[:, np.asarray(a.qpos_adr)], dtype=float))
+        return np.stack(q, 1), np.stack(pos, 1), np.stack(quat, 1)
 
     def _home_pose(self) -> HomePose:
         ms = self.measure_at(self.robot.make_data().qpos)
@@ -227,34 +300,63 @@ class Env:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
         rnd = self.randomization if randomization is None else randomization
         B, A, n = int(batch_size), self.n_arms, self.n_joints
-        kq, km, kt, kp = jax.random.split(key, 4)
+        kq, km, kt, kp = _split4(key)
         q0 = np.broadcast_to(self.home.q, (B, A, n)).copy()
         if rnd.q_noise > 0:
             q0 += np.asarray(jax.random.uniform(kq, (B, A, n), minval=-1.0, maxval=1.0)) * rnd.q_noise
             q0 = np.clip(q0, np.stack([a.q_min for a in self.arms]), np.stack([a.q_max for a in self.arms]))
         mp = self._randomize_model(km, B, rnd)
-        task_state = jax.vmap(lambda k: self.task.init(k, self.home))(jax.random.split(kt, B))
-        qpos = np.broadcast_to(self.model.qpos0, (B, self.model.nq)).copy()
-        key_id = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_KEY, "home")
-        if key_id >= 0:
-            qpos[:] = self.model.key_qpos[key_id]
+        qpos = np.broadcast_to(self._qpos_start(), (B, self.model.nq)).copy()
         for i in range(A):
             qpos[:, self.layout.qpos_adr[i]] = q0[:, i]
         # the controller starts holding the initial pose, then filters towards the task reference
         dtype = jnp.result_type(float)
-        ms = [self.measure_at(qpos[b]) for b in range(B)]
-        meas0 = ix.Measurement(*(jnp.asarray(np.stack([[getattr(mm, f) for mm in row] for row in ms]), dtype)
-                                 for f in ("q", "dq", "position", "orientation", "jacobian", "mass_matrix", "bias")))
-        ref = jax.vmap(lambda ts: self.task.reference(ts, 0.0))(task_state)
-        obs = Observation(meas0, ref, jnp.zeros(B), jnp.zeros((B, A)))
-        cmd = jax.vmap(lambda o: impedance_policy(o, Gains.default()))(obs)
-        current = cmd.replace(position=meas0.position, orientation=meas0.orientation, nullspace_q=meas0.q,
-                              wrench=jnp.zeros_like(cmd.wrench))
-        cstate = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), ix.init(self.config, cmd, current=current))
+        if B > 1 and rnd.q_noise <= 0:  # every env starts at the same pose: measure it once
+            pose0 = tuple(np.broadcast_to(x, (B,) + x.shape[1:]) for x in self._measure_poses(qpos[:1]))
+        else:
+            pose0 = self._measure_poses(qpos)
+        pose0 = tuple(np.asarray(x, dtype) for x in pose0)
+        task_state, cstate, keys, cmds = self._reset_jax(B, dtype)(kt, kp, *pose0)
+        for c in cmds:  # ix.init's value checks (jitted above: they need concrete values)
+            validate(self.config, command=c)
         state = SimState(physics=self.engine.init(qpos, mp), controller=cstate, task=task_state,
                          model=self.engine.model_params(mp), time=jnp.zeros(B, dtype),
-                         contact_force=jnp.zeros((B, A), dtype), key=jax.random.split(kp, B))
+                         contact_force=jnp.zeros((B, A), dtype), key=keys)
         return self.engine.place(state)
+
+    def _qpos_start(self) -> np.ndarray:
+        """The model's ``qpos`` before the arms' start pose is written: its ``home`` keyframe, else ``qpos0``."""
+        key_id = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_KEY, "home")
+        return self.model.key_qpos[key_id] if key_id >= 0 else self.model.qpos0
+
+    def _reset_jax(self, B: int, dtype):
+        """The JAX rest of :meth:`reset` for ``B`` envs: ``(kt, kp, q0, position0, orientation0) ->
+        (task_state, controller_state, keys, (command, current))``, a :class:`_Replay` (traced once, replayed
+        op by op: bitwise the eager result) cached for the current :attr:`task` and :attr:`config` (by
+        identity) and :attr:`home` (by identity and contents: the home is closed over, as eagerly)."""
+        task, cfg, home, A = self.task, self.config, self.home, self.n_arms
+        ck = ("reset", B, np.dtype(dtype).name)
+        hsig = _home_signature(home)
+        hit = self._cache.get(ck)
+        if hit is not None and hit[0] is task and hit[1] is cfg and hit[2] is home and hit[3] == hsig:
+            return hit[4]
+
+        def run(kt, kp, q0, position0, orientation0):
+            task_state = jax.vmap(lambda k: task.init(k, home))(jax.random.split(kt, B))
+            ref = jax.vmap(lambda ts: task.reference(ts, 0.0))(task_state)
+            # only the pose enters the state (command, current, ix.init): the Jacobian, mass matrix and bias
+            # are not measured (the fixed impedance_policy reads the reference only)
+            meas0 = ix.Measurement(q0, jnp.zeros_like(q0), position0, orientation0, None)
+            obs = Observation(meas0, ref, jnp.zeros(B), jnp.zeros((B, A)))
+            cmd = jax.vmap(lambda o: impedance_policy(o, Gains.default()))(obs)
+            current = cmd.replace(position=meas0.position, orientation=meas0.orientation, nullspace_q=meas0.q,
+                                  wrench=jnp.zeros_like(cmd.wrench))
+            cstate = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), ix.init(cfg, cmd, current=current))
+            return task_state, cstate, jax.random.split(kp, B), (cmd, current)
+
+        fn = _Replay(run)
+        self._cache[ck] = (task, cfg, home, hsig, fn)
+        return fn
 
     # ------------------------------------------------------------------------------------------ step
 

@@ -62,10 +62,21 @@ class MJXBackend:
     # ------------------------------------------------------------------------------------ state
 
     def init(self, qpos, model):
-        mjx = mjx_module()
         dtype = jnp.result_type(float)
-        dx0 = mjx.make_data(self.mjx_model)
-        return jax.vmap(lambda q: dx0.replace(qpos=jnp.asarray(q, dtype)))(jnp.asarray(qpos, dtype))
+        return self._init_fn(dtype)(np.asarray(qpos, dtype))
+
+    def _init_fn(self, dtype):
+        """``qpos (B, nq) -> Data`` (``mjx.make_data`` with ``qpos`` set, B leading), jitted; built once per
+        ``mjx.Model`` (by identity) and dtype."""
+        mx = self.mjx_model
+        cache = self.__dict__.setdefault("_init_cache", {})
+        hit = cache.get(np.dtype(dtype).name)
+        if hit is not None and hit[0] is mx:
+            return hit[1]
+        dx0 = mjx_module().make_data(mx)
+        fn = jax.jit(lambda q: jax.vmap(lambda qq: dx0.replace(qpos=qq))(q))
+        cache[np.dtype(dtype).name] = (mx, fn)
+        return fn
 
     def model_params(self, model):
         dtype = jnp.result_type(float)
