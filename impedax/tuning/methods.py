@@ -127,8 +127,9 @@ def many(k: int, optimizer: Optional[optax.GradientTransformation] = None, lr_sc
         (losses, terms), grads = problem.objective.many_value_and_grad(state["x"], st)
         x, o = step(grads, state["opt"], state["x"], scales.astype(state["x"].dtype))
         losses = np.asarray(losses, float)
-        return dict(x=x, opt=o), dict(loss=float(np.nanmin(losses)) if np.any(np.isfinite(losses)) else float("nan"),
-                                      losses=losses.tolist(), env_steps=k * problem.gradient_env_steps(st.time.shape[1]),
+        best = float(np.nanmin(losses)) if np.any(np.isfinite(losses)) else float("nan")
+        return dict(x=x, opt=o), dict(loss=best, losses=losses.tolist(),
+                                      env_steps=k * problem.gradient_env_steps(st.time.shape[1]),
                                       grad_norm=np.linalg.norm(np.asarray(grads), axis=-1).tolist())
 
     return Method(name, init, update, lambda p: k * p.gradient_env_steps(batch_size or p.batch_size),
