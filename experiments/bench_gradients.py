@@ -29,7 +29,9 @@ constraint solver's value, the unconstrained ``qacc_smooth``'s derivative); PHYS
 (``mjDSBL_CONSTRAINT``: no solver at all, but also no joint frictionloss). Each row also gives the loss and
 the largest relative gradient difference to the baseline (``loss_rel_diff``, ``grad_rel_diff``: "same
 results"), and the kernel counts of the compiled forward and value_and_grad programs (``experiments/
-bench_kernels.py``'s counter: the reverse pass's op counts).
+bench_kernels.py``'s counter: the reverse pass's op counts), also by where they come from
+(``*_kernels_by_source``: MJX solver / constraints / dynamics, measurement, controller, loss, the rollout's
+own glue and unattributed copies; forward vs transposed ops).
 
     python experiments/bench_gradients.py --horizons 50 --batches 8 --variants off/full/default,step/full/default,\
         step/straight_through/default,solver/straight_through/default,every:10/full/default,off/full/no-limits
@@ -44,7 +46,7 @@ from __future__ import annotations
 import time
 
 import _bench_common as bc
-from bench_kernels import count_kernels
+from bench_kernels import count_kernels, kernels_by_source
 
 GOAL_RATIO = 4.0
 
@@ -172,6 +174,7 @@ def main():
                         row[f"{name}_kernels"] = kc["kernels"]
                         row[f"{name}_library_calls"] = kc["library_calls"]
                         row[f"{name}_while_loops"] = kc["while_loops"]
+                        row[f"{name}_kernels_by_source"] = kernels_by_source(compiled.as_text())
                     out = jax.block_until_ready(compiled(theta0, state))
                     best = float("inf")
                     for _ in range(repeat):
@@ -204,7 +207,9 @@ def main():
                 row["goal<4x"] = "yes" if row["grad_over_forward"] < GOAL_RATIO else "no"
                 row["env_steps_per_s_forward"] = B * T / row["forward_s"]
                 rows.append(row)
-                print(bc.table([row], list(row)), flush=True)
+                print(bc.table([row], [k for k, v in row.items() if not isinstance(v, dict)]), flush=True)
+                for k in [k for k, v in row.items() if isinstance(v, dict)]:
+                    print(f"  {k}: {row[k]}", flush=True)
                 bc.write_json(a.out, "gradients_partial", dict(machine=info, rows=rows, partial=True), quiet=True)
     title = (f"one tuning iteration vs forward rollout, {a.robot} Reach, solver {a.iterations}/{a.ls_iterations} "
              f"iterations, {info['device_kind']} ({info['backend']})")

@@ -69,6 +69,102 @@ def _computations(text: str):
     return comps, entry
 
 
+def _kernels(hlo_text: str):
+    """``(opcode, line)`` of every counted kernel (the traversal of :func:`count_kernels`), then the
+    control-flow instructions (while, conditional, call) are yielded too, with ``counted=False``."""
+    comps, entry = _computations(hlo_text)
+    seen = set()
+
+    def visit(name):
+        if name in seen or name not in comps:
+            return
+        seen.add(name)
+        for op, line in comps[name]:
+            if op in _TRIVIAL:
+                continue
+            yield op, line
+            if op == "while":
+                for key in ("body", "condition"):
+                    m = re.search(key + r"=%?([\w.\-]+)", line)
+                    if m:
+                        yield from visit(m.group(1))
+            elif op == "conditional":
+                for m in re.finditer(r"(?:branch_computations=\{([^}]*)\}|(?:true|false)_computation=%?([\w.\-]+))",
+                                     line):
+                    for n in (m.group(1) or m.group(2)).split(","):
+                        yield from visit(n.strip().lstrip("%"))
+            elif op == "call":
+                m = re.search(r"to_apply=%?([\w.\-]+)", line)
+                if m:
+                    yield from visit(m.group(1))
+
+    yield from visit(entry)
+
+
+#: Where a kernel comes from, by the innermost source file of its stack that names a part (first match wins;
+#: generic helpers such as mjx's math/scan/support or jax's own files are skipped on the way up).
+_SOURCES = (("mjx solver", ("mjx/_src/solver.py",)), ("mjx constraints", ("mjx/_src/constraint.py",)),
+            ("mjx collision", ("mjx/_src/collision",)),
+            ("mjx dynamics", ("mjx/_src/smooth.py", "mjx/_src/passive.py", "mjx/_src/forward.py",
+                              "mjx/_src/derivative.py", "mjx/_src/sensor.py")),
+            ("measurement", ("impedax/measure.py",)),
+            ("controller", ("impedax/controller.py", "impedax/nullspace.py", "impedax/linalg.py", "impedax/filters.py",
+                            "impedax/faults.py", "impedax/orientation.py", "impedax/validation.py")),
+            ("policy and task", ("impedax/sim/policies.py", "impedax/sim/tasks/")),
+            ("loss and parameters", ("impedax/tuning/",)),
+            ("actuation and glue", ("impedax/sim/mjx_backend.py", "impedax/sim/backend.py", "impedax/sim/env.py",
+                                    "impedax/sim/rollout.py", "impedax/sim/windows.py", "impedax/sim/metrics.py")))
+
+
+def _stack_tables(hlo_text: str):
+    """The module's FileNames / FileLocations / StackFrames tables: ``frame id -> (file, parent id)``."""
+    files, locs, frames, part = {}, {}, {}, None
+    for line in hlo_text.splitlines():
+        if line in ("FileNames", "FunctionNames", "FileLocations", "StackFrames"):
+            part = line
+            continue
+        if not line or not line[0].isdigit():
+            if line and not line[0].isdigit():
+                part = None
+            continue
+        k, _, rest = line.partition(" ")
+        if part == "FileNames":
+            files[int(k)] = rest.strip().strip('"')
+        elif part == "FileLocations":
+            m = re.search(r"file_name_id=(\d+)", rest)
+            locs[int(k)] = int(m.group(1)) if m else 0
+        elif part == "StackFrames":
+            m = re.search(r"file_location_id=(\d+) parent_frame_id=(\d+)", rest)
+            if m:  # parent_frame_id is 1-based (0: none)
+                frames[int(k)] = (files.get(locs.get(int(m.group(1)), 0), ""), int(m.group(2)) - 1)
+    return frames
+
+
+def kernels_by_source(hlo_text: str) -> dict:
+    """Kernels of the module by where they come from (:data:`_SOURCES`) and by direction: ``{part:
+    {"forward": n, "reverse": n}}``; "reverse" are the kernels of transposed (VJP) ops (``transpose(`` in
+    their op name). Needs the stack-frame tables XLA prints with ``as_text()`` (jax >= 0.5); kernels
+    without source are "other"."""
+    frames = _stack_tables(hlo_text)
+    out = {}
+    for op, line in _kernels(hlo_text):
+        if op in ("while", "conditional", "call"):
+            continue
+        part = "other"
+        m = re.search(r"stack_frame_id=(\d+)", line)
+        fid, hops = (int(m.group(1)) if m else 0), 0
+        while fid in frames and hops < 200 and part == "other":
+            f, fid = frames[fid]
+            hops += 1
+            for name, keys in _SOURCES:
+                if any(key in f for key in keys):
+                    part = name
+                    break
+        d = "reverse" if "transpose(" in (re.search(r'op_name="([^"]*)"', line) or [None, ""])[1] else "forward"
+        out.setdefault(part, {"forward": 0, "reverse": 0})[d] += 1
+    return out
+
+
 def count_kernels(hlo_text: str) -> dict:
     """Kernel counts of an optimised HLO module (``compiled.as_text()``); see the module docstring."""
     comps, entry = _computations(hlo_text)

@@ -39,3 +39,23 @@ def test_counter_sees_library_calls_and_loops():
         return jax.lax.fori_loop(0, 3, lambda i, y: jnp.linalg.svd(y, compute_uv=False)[..., None] * y, x)
     c = bk.count_kernels(jax.jit(f).lower(jnp.ones((4, 6, 6))).compile().as_text())
     assert c["while_loops"] == 1 and c["library_calls"] >= 1, c
+
+
+def test_kernels_by_source_attributes_forward_and_reverse_kernels():
+    """Every counted kernel gets one source part; the projector's reverse pass is 'controller', 'reverse'."""
+    import jax
+    import jax.numpy as jnp
+
+    from impedax import nullspace
+
+    def f(jac, tau):
+        return jnp.sum(nullspace.project_exact_cholesky(jac, tau, 1e-6) ** 2)
+
+    j, t = jnp.ones((6, 7)) + jnp.eye(6, 7), jnp.arange(7.0)
+    fwd = jax.jit(f).lower(j, t).compile().as_text()
+    rev = jax.jit(jax.grad(f)).lower(j, t).compile().as_text()
+    for text in (fwd, rev):
+        parts = bk.kernels_by_source(text)
+        assert sum(v["forward"] + v["reverse"] for v in parts.values()) == bk.count_kernels(text)["kernels"]
+    assert bk.kernels_by_source(fwd)["controller"]["reverse"] == 0
+    assert bk.kernels_by_source(rev)["controller"]["reverse"] > 0
