@@ -19,7 +19,9 @@ W steps long:
 The trajectory equals that of :func:`impedax.sim.rollout` (the same deterministic steps, from the same
 states; float reassociation aside) and the gradient equals that of ``rollout(..., truncate=W)``. The cost:
 2 x B x T env-steps (the forward pass is simulated twice) and a reverse pass over (T / W) x B envs for W
-steps instead of B envs for T steps: about T / W times fewer sequential steps to differentiate.
+steps instead of B envs for T steps: about T / W times fewer sequential steps to differentiate. Measured on
+an H200 (256 envs x 300 steps, the tuning loss): one value_and_grad 2.40x its forward rollout with W = 50 and
+3.28x with W = 100, against 6.05x for full backpropagation (``experiments/PERFORMANCE.md``).
 """
 
 from __future__ import annotations
