@@ -70,8 +70,9 @@ def _computations(text: str):
 
 
 def _kernels(hlo_text: str):
-    """``(opcode, line)`` of every counted kernel (the traversal of :func:`count_kernels`), then the
-    control-flow instructions (while, conditional, call) are yielded too, with ``counted=False``."""
+    """``(opcode, line)`` of every non-trivial instruction of the entry computation and of the computations
+    it runs (while bodies and conditions, conditional branches, calls), each computation once; the
+    control-flow instructions themselves (while, conditional, call) are yielded too."""
     comps, entry = _computations(hlo_text)
     seen = set()
 
@@ -167,48 +168,25 @@ def kernels_by_source(hlo_text: str) -> dict:
 
 def count_kernels(hlo_text: str) -> dict:
     """Kernel counts of an optimised HLO module (``compiled.as_text()``); see the module docstring."""
-    comps, entry = _computations(hlo_text)
     c = Counter()
     other, targets, kinds = Counter(), Counter(), Counter()
-    seen = set()
-
-    def visit(name):
-        if name in seen or name not in comps:
-            return
-        seen.add(name)
-        for op, line in comps[name]:
-            if op in _TRIVIAL:
-                continue
-            c["kernels"] += 1
-            if op == "fusion":
-                c["fusions"] += 1
-                k = re.search(r"kind=(k\w+)", line)
-                kinds[k.group(1) if k else "?"] += 1
-            elif op in _LIBRARY:
-                c["library_calls"] += 1
-                t = re.search(r'custom_call_target="([^"]+)"', line)
-                targets[t.group(1) if t else op] += 1
-            elif op == "while":
-                c["while_loops"] += 1
-                for key in ("body", "condition"):
-                    m = re.search(key + r"=%?([\w.\-]+)", line)
-                    if m:
-                        visit(m.group(1))
-            elif op == "conditional":
-                c["conditionals"] += 1
-                for m in re.finditer(r"(?:branch_computations=\{([^}]*)\}|(?:true|false)_computation=%?([\w.\-]+))",
-                                     line):
-                    for n in (m.group(1) or m.group(2)).split(","):
-                        visit(n.strip().lstrip("%"))
-            elif op == "call":
-                m = re.search(r"to_apply=%?([\w.\-]+)", line)
-                if m:
-                    visit(m.group(1))
-            else:
-                c["other_unfused"] += 1
-                other[op] += 1
-
-    visit(entry)
+    for op, line in _kernels(hlo_text):
+        c["kernels"] += 1
+        if op == "fusion":
+            c["fusions"] += 1
+            k = re.search(r"kind=(k\w+)", line)
+            kinds[k.group(1) if k else "?"] += 1
+        elif op in _LIBRARY:
+            c["library_calls"] += 1
+            t = re.search(r'custom_call_target="([^"]+)"', line)
+            targets[t.group(1) if t else op] += 1
+        elif op == "while":
+            c["while_loops"] += 1
+        elif op == "conditional":
+            c["conditionals"] += 1
+        elif op != "call":
+            c["other_unfused"] += 1
+            other[op] += 1
     out = {k: int(c[k]) for k in ("kernels", "fusions", "library_calls", "while_loops", "conditionals",
                                   "other_unfused")}
     out["library_targets"] = dict(targets)
