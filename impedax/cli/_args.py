@@ -83,6 +83,9 @@ def _add_common(p: argparse.ArgumentParser, out_default: str) -> None:
     g.add_argument("--progress", action=argparse.BooleanOptionalAction, default=None,
                    help="progress bars (default: on when stderr is a terminal)")
     g.add_argument("--x64", action="store_true", help="float64 everywhere (default float32)")
+    g.add_argument("--compile-cache", metavar="DIR", default=None,
+                   help="keep compiled programs in DIR and reuse them in later runs (JAX's persistent compilation "
+                        "cache; also $IMPEDAX_COMPILE_CACHE)")
     g.add_argument("--debug", action="store_true", help="print the traceback on failures")
 
 

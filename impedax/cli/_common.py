@@ -56,6 +56,12 @@ def _setup_jax(args) -> None:
         import jax
 
         jax.config.update("jax_enable_x64", True)
+    from impedax import compile_cache
+
+    if getattr(args, "compile_cache", None):
+        compile_cache.enable(args.compile_cache)
+    else:
+        compile_cache.enable_from_env()
 
 
 def _resolve_backend(name: str) -> str:
