@@ -50,6 +50,9 @@ want contact_soft && part contact_soft ${TS:-540} contact_gradients.py --horizon
 # its env-step budget; one part per call (session 5: 200-270 s each on an H200).
 GW=${GW:-off/full/default/full,off/full/default/windows:100,off/full/default/windows:50}
 want gradients_win && part gradients_win ${GW_S:-240} bench_gradients.py --horizons 300 --batches 256 --repeat 3 --variants $GW
+# tuning parts share compiled programs through JAX's persistent cache (same task and shapes in another part load
+# instead of compiling; results.json says compile_cache); the benchmarks above always compile cold
+export IMPEDAX_COMPILE_CACHE=/tmp/jaxcache
 W14="--n-envs 128 --grad-envs 32 --test-envs 1024 --horizon 300 --popsize 16 --budget-env-steps 2880000 --bb-factor 10 --method-time-s 25 --lr 0.2 --truncate 50 --parallel --no-checkpoint"
 want w14_track && part w14_track ${TS:-300} tune_gains.py --tasks panda_track --params gains $W14 --methods default,adam,cmaes,sep_cmaes,random
 want w14_wipe && part w14_wipe ${TS:-300} tune_gains.py --tasks panda_wipe --params gains $W14 --methods default,adam,cmaes,sep_cmaes,random

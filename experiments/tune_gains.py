@@ -329,8 +329,12 @@ def main(argv=None):
     out.mkdir(parents=True, exist_ok=True)
     import jax
 
+    from impedax import compile_cache
+
+    cache = compile_cache.enable_from_env()  # $IMPEDAX_COMPILE_CACHE: compile times then include cache loads
     t0 = time.perf_counter()
-    res = dict(args=vars(a), device=str(jax.devices()[0]), platform=jax.default_backend(), tasks={})
+    res = dict(args=vars(a), device=str(jax.devices()[0]), platform=jax.default_backend(), tasks={},
+               compile_cache=None if cache is None else str(cache))
     for t in a.tasks:
         res["tasks"][t] = run_task(t, a, out)
         (out / "results.json").write_text(json.dumps(res, indent=1, default=float))
