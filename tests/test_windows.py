@@ -34,6 +34,7 @@ class _ToyEngine:
     loop = MJXBackend.loop
     checkpoint = MJXBackend.checkpoint
     truncate = MJXBackend.truncate
+    jit = MJXBackend.jit
 
 
 def _reference(t):

@@ -99,6 +99,6 @@ def rollout_windows(env: Env, state: SimState, policy=impedance_policy, params=N
     if jit:
         key = ("rollout_windows", policy, record, int(n_steps), int(window), checkpoint)
         if key not in env._cache:
-            env._cache[key] = jax.jit(fn)
+            env._cache[key] = env.engine.jit(fn)
         fn = env._cache[key]
     return fn(state, params)

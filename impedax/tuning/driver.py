@@ -112,6 +112,7 @@ def stop_reason(since: int, patience: Optional[int], wall: float, time_limit_s: 
         return "time"
     return None
 
+
 def run(method: Method, problem: Problem, x0=None, *, budget_env_steps: Optional[float] = None,
         time_limit_s: Optional[float] = None, max_iters: Optional[int] = None, validation=None,
         eval_every: int = 1, patience: Optional[int] = None, min_delta: float = 1e-3, key=None,

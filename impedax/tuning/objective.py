@@ -102,12 +102,16 @@ class Objective:
       checkpoint: rematerialise each step in the backward pass (bounded memory, ~1.3-2x compute).
       parallel: with ``truncate``: the windows side by side, stacked on the env batch (time-parallel
         truncated backpropagation, :mod:`impedax.sim.windows`); one rollout then simulates 2 x B x T
-        env-steps (:meth:`env_steps_per_rollout`).
+        env-steps (:meth:`gradient_env_steps`).
       context: keyword overrides of :class:`LossContext` (e.g. ``position_scale``).
 
     All methods take ``(theta, state)`` with ``state`` from ``env.reset(key, B)``; the loss is the mean over
     the B envs (and arms). They return ``(loss, terms)`` with ``terms`` the env-mean of each loss term.
     """
+
+    #: windows side by side in the gradient programs (set by ``__init__``; the class default serves subclasses
+    #: that build their own state)
+    parallel = False
 
     def __init__(self, env: Env, space: Space, loss: Loss, n_steps: int, policy=impedance_policy,
                  truncate: Optional[int] = None, checkpoint: bool = False, parallel: bool = False, **context):
@@ -142,7 +146,7 @@ class Objective:
         """:meth:`rollout_loss` as the gradient programs compute it: the same value; with ``parallel`` the
         truncation windows side by side (what :meth:`value_and_grad` differentiates); otherwise
         :meth:`rollout_loss` itself (which subclasses may override)."""
-        if getattr(self, "parallel", False):
+        if self.parallel:
             return self._loss(theta, state, windowed=True)
         return self.rollout_loss(theta, state)
 
@@ -230,4 +234,4 @@ class Objective:
     def gradient_env_steps(self, n_envs: int) -> int:
         """Simulated env-steps of one gradient of ``n_envs`` envs: B x T, twice that with ``parallel`` (the
         gradient-free pass that finds the windows' start states, then the windows)."""
-        return int(n_envs) * self.n_steps * (2 if getattr(self, "parallel", False) else 1)
+        return int(n_envs) * self.n_steps * (2 if self.parallel else 1)
