@@ -39,11 +39,15 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _tune_tasks import build_env  # noqa: E402
 
 
+VARIANTS = ("nominal", "soft", "smooth", "soft_smooth")
+
+
 def parse(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--horizons", default="50,100,200,400")
     p.add_argument("--windows", default="0,25,100", help="truncation windows [steps] (0: full backpropagation)")
-    p.add_argument("--variants", default="nominal,soft,smooth,soft_smooth")
+    p.add_argument("--variants", default="nominal,soft,smooth,soft_smooth",
+                   help="comma-separated; 'name:W1/W2' gives a variant its own windows (else --windows)")
     p.add_argument("--soft", type=float, default=0.3, help="pad solref time constant [s] of the soft variant")
     p.add_argument("--n-envs", type=int, default=64, help="envs per rollout (the gradient of their mean loss)")
     p.add_argument("--pairs", type=int, default=64, help="antithetic perturbation pairs of the smoothed estimate")
@@ -57,7 +61,13 @@ def parse(argv=None):
         a.horizons, a.windows, a.variants, a.n_envs, a.pairs, a.chunk = "10,30", "0,10", "nominal", 1, 8, 16
     a.horizons = sorted(int(h) for h in a.horizons.split(","))
     a.windows = [int(w) for w in a.windows.split(",")]
-    a.variants = [v for v in a.variants.split(",") if v]
+    a.variant_windows = {}
+    for v in (v for v in a.variants.split(",") if v):
+        name, _, ws = v.partition(":")
+        if name not in VARIANTS:
+            p.error(f"unknown variant {name!r}; {VARIANTS}")
+        a.variant_windows[name] = [int(w) for w in ws.split("/")] if ws else list(a.windows)
+    a.variants = list(a.variant_windows)
     return a
 
 
@@ -115,7 +125,8 @@ def main(argv=None):
     state = env.reset(jax.random.PRNGKey(a.seed), a.n_envs)
     x0 = jnp.asarray(space.ravel(space.init()))
     d = int(x0.size)
-    res = dict(args=vars(a), device=str(jax.devices()[0]), n_params=d, horizons=H, windows=a.windows,
+    res = dict(args={k: v for k, v in vars(a).items() if k != "variant_windows"},
+               variant_windows=a.variant_windows, device=str(jax.devices()[0]), n_params=d, horizons=H, windows=a.windows,
                variants={}, smoothed={})
 
     # smoothed reference on the nominal model and loss: forward rollouts of theta +- sigma e_i, chunked
@@ -151,7 +162,7 @@ def main(argv=None):
         venv = build_env("panda_wipe", quick, soft=soft)[0] if soft else env
         vloss = tuning.wiping_loss(smooth="smooth" in var)
         res["variants"][var] = {}
-        for w in a.windows:
+        for w in a.variant_windows[var]:
             _, grads = _prefix_losses(venv, space, vloss, policies.impedance_policy, T, H, w, not quick)
             t0 = time.perf_counter()
             fn = jax.jit(grads).lower(x0, state).compile()

@@ -64,4 +64,15 @@ want w14_iiwa && part w14_iiwa ${TS:-300} tune_gains.py --tasks iiwa_track --par
 want wsched_wipe && part wsched_wipe ${TS:-360} tune_gains.py --tasks panda_wipe --params schedule --knots 16 $W14 --methods default,adam,sep_cmaes,random
 want wsoft_wipe && part wsoft_wipe ${TS:-360} tune_gains.py --tasks panda_wipe --params gains $W14 --methods default,adam --soft-contact 0.3 --smooth-force
 want wmany_track && part wmany_track ${TS:-360} tune_gains.py --tasks panda_track --params gains $W14 --learners 8 --methods default,many,cmaes
+# session 6: the learning-rate schedule runs over the iterations the wall-clock cap allows (--grad-iters; session 5's
+# schedules were sized for 150 iterations and cut by the 25 s cap at 40-61, so Adam never annealed below ~0.6 lr),
+# black-box methods 28.8 M env-steps (>= 10x every gradient budget here). x14_track: 64 envs per gradient (launch-
+# bound: about the wall-clock of 32, half the gradient noise); x14_wipe: nominal vs softened-pad + low-passed-force
+# gradients side by side (adam, adam_soft), both scored on the nominal model; contact_q: gradient quality in contact
+# (cosine to a smoothed finite-difference estimate) per horizon, full vs 50-step windows, nominal and softened.
+X14="--n-envs 128 --test-envs 1024 --horizon 300 --popsize 16 --method-time-s 25 --lr 0.2 --truncate 50 --parallel --no-checkpoint --bb-budget-env-steps 28800000"
+want x14_track && part x14_track ${TS:-330} tune_gains.py --tasks panda_track --params gains $X14 --grad-envs 64 --grad-iters 45 --methods default,adam,cmaes,sep_cmaes,random
+want x14_wipe && part x14_wipe ${TS:-560} tune_gains.py --tasks panda_wipe --params gains $X14 --grad-envs 32 --grad-iters 40 --soft-contact 0.3 --smooth-force --methods default,adam,adam_soft,cmaes,sep_cmaes
+want x14_iiwa && part x14_iiwa ${TS:-330} tune_gains.py --tasks iiwa_track --params gains $X14 --grad-envs 64 --grad-iters 45 --methods default,adam,cmaes,sep_cmaes,random
+want contact_q && part contact_q ${TS:-560} contact_gradients.py --horizons 50,100,200,300 --variants nominal:0/50,soft_smooth:50 --n-envs 64 --pairs 64
 echo total $SECONDS s

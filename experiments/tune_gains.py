@@ -12,6 +12,9 @@ Methods (``--methods``):
 - ``adam``: stochastic gradients: each iteration draws ``--grad-envs`` fresh randomized envs (new key) and
   takes an optax Adam step with a cosine learning-rate schedule (``--lr`` down to ``--lr / 10``); one
   iteration costs grad-envs x T env-steps (the backward pass costs wall-clock, not env-steps);
+- ``adam_soft`` (wipe only; needs ``--soft-contact`` and/or ``--smooth-force``): ``adam`` differentiating the
+  softened pad model and/or the low-passed force loss, scored like every method on the nominal model and
+  loss; with both ``adam`` and ``adam_soft`` in one run the effect of the softening is measured side by side;
 - ``many``: ``--learners`` K Adam learners in one compiled iteration (vmap), learning rates ``--lr`` x
   geometric factors 1/4..4, each on its own fresh envs; the answer is the best of K on validation;
 - ``cmaes`` (full covariance, skipped above 100 parameters), ``sep_cmaes`` (diagonal, any dimension),
@@ -19,7 +22,9 @@ Methods (``--methods``):
   candidates per generation on ``--n-envs`` fresh envs.
 
 Budgets: gradient methods get ``--budget-env-steps`` (``many``: K times it); black-box methods
-``--bb-factor`` (>= 10) times as many; every method is also capped at ``--method-time-s`` of wall-clock
+``--bb-factor`` (>= 10) times as many (or ``--bb-budget-env-steps``, at least 10x); ``--grad-iters N``
+sets the gradient budget to N iterations, which is also the length of the learning-rate schedule (so that a
+run cut by the time limit has annealed: the schedule runs over the iterations the budget allows); every method is also capped at ``--method-time-s`` of wall-clock
 (compile, validation and one discarded warm-up update excluded, compile and warm-up times reported apart:
 ``tuning.run(warmup=True)``; ``--no-warmup`` charges the first iteration's one-time costs). Equal-budget comparisons are read from the
 runs themselves: each black-box method's best answer within the gradient method's env-steps and within its
@@ -49,8 +54,9 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _tune_tasks import PARAMS, TASKS, build_env, parameterise  # noqa: E402
 
-METHODS = ("default", "adam", "many", "cmaes", "sep_cmaes", "random", "bo")
+METHODS = ("default", "adam", "adam_soft", "many", "cmaes", "sep_cmaes", "random", "bo")
 BLACKBOX = ("cmaes", "sep_cmaes", "random", "bo")
+GRADIENT = ("adam", "adam_soft", "many")
 
 
 def parse(argv=None):
@@ -67,7 +73,11 @@ def parse(argv=None):
     p.add_argument("--horizon", type=int, default=300, help="control steps T per rollout (1 kHz)")
     p.add_argument("--budget-env-steps", type=float, default=None,
                    help="env-steps of a gradient method (default 100 x grad-envs x T)")
+    p.add_argument("--grad-iters", type=int, default=None,
+                   help="gradient budget in iterations (overrides --budget-env-steps; the schedule's length)")
     p.add_argument("--bb-factor", type=float, default=10.0, help="black-box budget / gradient budget")
+    p.add_argument("--bb-budget-env-steps", type=float, default=None,
+                   help="black-box budget [env-steps] (overrides --bb-factor; at least 10x the gradient budget)")
     p.add_argument("--popsize", type=int, default=16, help="candidates per black-box generation")
     p.add_argument("--learners", type=int, default=8, help="K learners of 'many'")
     p.add_argument("--sigma", type=float, default=1.0, help="initial ES step [unconstrained units]")
@@ -116,6 +126,10 @@ def parse(argv=None):
     bad = [t for t in a.tasks if t not in TASKS] + [m for m in a.methods if m not in METHODS]
     if bad:
         p.error(f"unknown tasks/methods {bad}; tasks {TASKS}, methods {METHODS}")
+    if "adam_soft" in a.methods and not (a.soft_contact or a.smooth_force):
+        p.error("adam_soft needs --soft-contact and/or --smooth-force")
+    if a.grad_iters is not None and a.grad_iters < 1:
+        p.error("--grad-iters must be >= 1")
     return a
 
 
@@ -125,8 +139,8 @@ def make_method(name, a, n_iters, d):
     from impedax import tuning
 
     sched = optax.cosine_decay_schedule(a.lr, max(1, n_iters), alpha=0.1)
-    if name == "adam":
-        return tuning.methods.gradient(optax.adam(sched), name="adam")
+    if name in ("adam", "adam_soft"):
+        return tuning.methods.gradient(optax.adam(sched), name=name)
     if name == "many":
         k = a.learners
         scales = np.geomspace(0.25, 4.0, k) if k > 1 else np.ones(1)
@@ -177,7 +191,9 @@ def run_task(name, a, out: Path):
     par = bool(a.parallel and a.truncate)
     obj = tuning.Objective(env, space, loss, a.horizon, policy=policy, truncate=a.truncate or None, checkpoint=ck,
                            parallel=par)
-    grad_obj = obj
+    grad_obj = obj  # what the gradient methods differentiate ("adam" the nominal one when "adam_soft" runs)
+    if (a.soft_contact or a.smooth_force) and name != "panda_wipe":
+        raise SystemExit("--soft-contact / --smooth-force apply to panda_wipe only")
     if name == "panda_wipe" and (a.soft_contact or a.smooth_force):
         # gradients of a softened model and/or a smoother loss; every score on the nominal model and loss
         senv = build_env(name, a.quick, soft=dict(solref_time=a.soft_contact))[0] if a.soft_contact else env
@@ -191,9 +207,13 @@ def run_task(name, a, out: Path):
     val = env.reset(jax.random.PRNGKey(20_000 + a.seed), a.val_envs)
     tests = [env.reset(jax.random.PRNGKey(10_000 + i), a.n_envs) for i in range(a.test_envs // a.n_envs)]
     x0 = np.asarray(space.ravel(space.init()), float)
-    G = a.budget_env_steps
+    per_it = grad_obj.gradient_env_steps(a.grad_envs)
+    G = a.grad_iters * per_it if a.grad_iters else a.budget_env_steps
+    BB = int(a.bb_budget_env_steps) if a.bb_budget_env_steps else int(a.bb_factor * G)
+    if BB < 10 * G:
+        print(f"  warning: black-box budget {BB:.3g} < 10x the gradient budget {G:.3g}", flush=True)
     print(f"[{name}/{a.params}] {desc}\n  {d} parameters, T={a.horizon}, grad {a.grad_envs} envs/step, black-box "
-          f"P={P} x {a.n_envs} envs, budgets {G:.3g} (gradient) / {a.bb_factor * G:.3g} (black-box) env-steps, "
+          f"P={P} x {a.n_envs} envs, budgets {G:.3g} (gradient) / {BB:.3g} (black-box) env-steps, "
           f"test {a.test_envs} envs", flush=True)
     t0 = time.perf_counter()
     obj.compile(val, ("population",), population=P)
@@ -202,7 +222,7 @@ def run_task(name, a, out: Path):
     results, runs = {}, {}
     if "default" in a.methods:
         results["default"] = dict(final_loss=float(test_losses(obj, [x0], [val], P)[0]), env_steps=0, wall_s=0.0)
-    n_iters = max(1, G // grad_obj.gradient_env_steps(a.grad_envs))  # the learning-rate schedule's length
+    n_iters = max(1, G // per_it)  # the learning-rate schedule's length
     for m in a.methods:
         if m == "default":
             continue
@@ -210,10 +230,11 @@ def run_task(name, a, out: Path):
         if meth is None:
             print(f"  {m}: skipped ({d} parameters)", flush=True)
             continue
-        grad = m in ("adam", "many")
+        grad = m in GRADIENT
         bs = a.grad_envs if grad else a.n_envs
-        prob = tuning.Problem(grad_obj if grad else obj, batch_size=bs, key=jax.random.PRNGKey(a.seed + 1))
-        budget = G * (a.learners if m == "many" else 1) if grad else a.bb_factor * G
+        gobj = obj if (m == "adam" and "adam_soft" in a.methods) else grad_obj
+        prob = tuning.Problem(gobj if grad else obj, batch_size=bs, key=jax.random.PRNGKey(a.seed + 1))
+        budget = G * (a.learners if m == "many" else 1) if grad else BB
         t0 = time.perf_counter()
         r = tuning.run(meth, prob, x0, budget_env_steps=budget, time_limit_s=a.method_time_s or None,
                        max_iters=a.bo_max_evals if m == "bo" else None, validation=val, val_pad=P,
@@ -231,7 +252,7 @@ def run_task(name, a, out: Path):
     # targets and equal-budget reads (from the runs' snapshots: the best answer within a budget)
     bb = [m for m in BLACKBOX if m in runs]
     target = min((runs[m].best_val for m in bb), default=None)
-    gm = min((m for m in ("adam", "many") if m in runs), key=lambda m: runs[m].best_val, default=None)
+    gm = min((m for m in GRADIENT if m in runs), key=lambda m: runs[m].best_val, default=None)
     vecs, labels = [], []
     for m in ([m for m in ("default",) if m in results] + list(runs)):
         vecs.append(x0 if m == "default" else runs[m].x)
@@ -271,7 +292,8 @@ def run_task(name, a, out: Path):
     return dict(description=desc, params=a.params, remat=ck, solver_grad=a.solver_grad, truncate=a.truncate,
                 parallel_windows=par, soft_contact=a.soft_contact,
                 smooth_force=a.smooth_force, n_params=d, horizon=a.horizon, grad_envs=a.grad_envs,
-                n_envs=a.n_envs, test_envs=a.test_envs, budget_env_steps=G, bb_budget_env_steps=a.bb_factor * G,
+                n_envs=a.n_envs, test_envs=a.test_envs, budget_env_steps=G, bb_budget_env_steps=BB,
+                grad_iters=int(n_iters),
                 popsize=P, compile_s={k: float(v) for k, v in {**obj.compile_s, **(
                     {"soft_" + k: v for k, v in grad_obj.compile_s.items()} if grad_obj is not obj else {})}.items()},
                 target_loss=target, best_gradient_method=gm, methods=results, curves=curves,
@@ -287,7 +309,7 @@ def plot_curves(title, curves, default_loss, path):
 
     fig, axes = plt.subplots(1, 2, figsize=(11, 4))
     for m, c in curves.items():
-        ls = "-" if m in ("adam", "many") else "--"
+        ls = "-" if m in GRADIENT else "--"
         axes[0].plot(c["env_steps"], c["best_val"], ls, label=m, marker=".")
         axes[1].plot(c["wall_s"], c["best_val"], ls, label=m, marker=".")
     for ax, xl in zip(axes, ("training env-steps", "wall-clock [s] (compile and validation excluded)")):
