@@ -65,7 +65,8 @@ def parse(argv=None):
     p.add_argument("--tasks", default="panda_track,iiwa_track,panda_wipe")
     p.add_argument("--params", default="gains", choices=PARAMS, help="parameterisation")
     p.add_argument("--knots", type=int, default=16, help="knots of the schedule parameterisation")
-    p.add_argument("--methods", default=",".join(METHODS))
+    p.add_argument("--methods", default=",".join(m for m in METHODS if m != "adam_soft"),
+                   help="comma-separated; a gradient method may name its own learning rate: adam:0.5")
     p.add_argument("--n-envs", type=int, default=256, help="envs per black-box evaluation (and per validation)")
     p.add_argument("--grad-envs", type=int, default=32, help="fresh envs per gradient step")
     p.add_argument("--val-envs", type=int, default=None, help="validation envs (default --n-envs)")
@@ -123,28 +124,44 @@ def parse(argv=None):
         p.error("--test-envs must be a multiple of --n-envs and --val-envs equal to it (one compiled program)")
     a.tasks = [t for t in a.tasks.split(",") if t]
     a.methods = [m for m in a.methods.split(",") if m]
-    bad = [t for t in a.tasks if t not in TASKS] + [m for m in a.methods if m not in METHODS]
+    bad = [t for t in a.tasks if t not in TASKS] + [m for m in a.methods if not _valid(m)]
     if bad:
         p.error(f"unknown tasks/methods {bad}; tasks {TASKS}, methods {METHODS}")
-    if "adam_soft" in a.methods and not (a.soft_contact or a.smooth_force):
+    if any(method_of(m) == "adam_soft" for m in a.methods) and not (a.soft_contact or a.smooth_force):
         p.error("adam_soft needs --soft-contact and/or --smooth-force")
     if a.grad_iters is not None and a.grad_iters < 1:
         p.error("--grad-iters must be >= 1")
     return a
 
 
-def make_method(name, a, n_iters, d):
+def method_of(m):
+    """The method of a ``--methods`` entry (``adam:0.5`` -> ``adam``)."""
+    return m.partition(":")[0]
+
+
+def _valid(m):
+    name, sep, lr = m.partition(":")
+    if name not in METHODS or (sep and name not in GRADIENT):
+        return False
+    try:
+        return not sep or float(lr) > 0
+    except ValueError:
+        return False
+
+
+def make_method(label, a, n_iters, d):
     import optax
 
     from impedax import tuning
 
-    sched = optax.cosine_decay_schedule(a.lr, max(1, n_iters), alpha=0.1)
+    name, _, lr = label.partition(":")
+    sched = optax.cosine_decay_schedule(float(lr) if lr else a.lr, max(1, n_iters), alpha=0.1)
     if name in ("adam", "adam_soft"):
-        return tuning.methods.gradient(optax.adam(sched), name=name)
+        return tuning.methods.gradient(optax.adam(sched), name=label)
     if name == "many":
         k = a.learners
         scales = np.geomspace(0.25, 4.0, k) if k > 1 else np.ones(1)
-        return tuning.methods.many(k, optax.adam(sched), lr_scales=scales, name="many")
+        return tuning.methods.many(k, optax.adam(sched), lr_scales=scales, name=label)
     if name == "cmaes":
         return None if d > 100 else tuning.blackbox.cmaes(a.popsize, sigma=a.sigma, box=3 * a.box)
     if name == "sep_cmaes":
@@ -230,11 +247,12 @@ def run_task(name, a, out: Path):
         if meth is None:
             print(f"  {m}: skipped ({d} parameters)", flush=True)
             continue
-        grad = m in GRADIENT
+        grad = method_of(m) in GRADIENT
         bs = a.grad_envs if grad else a.n_envs
-        gobj = obj if (m == "adam" and "adam_soft" in a.methods) else grad_obj
+        nominal = method_of(m) != "adam_soft" and any(method_of(x) == "adam_soft" for x in a.methods)
+        gobj = obj if nominal else grad_obj
         prob = tuning.Problem(gobj if grad else obj, batch_size=bs, key=jax.random.PRNGKey(a.seed + 1))
-        budget = G * (a.learners if m == "many" else 1) if grad else BB
+        budget = G * (a.learners if method_of(m) == "many" else 1) if grad else BB
         t0 = time.perf_counter()
         r = tuning.run(meth, prob, x0, budget_env_steps=budget, time_limit_s=a.method_time_s or None,
                        max_iters=a.bo_max_evals if m == "bo" else None, validation=val, val_pad=P,
@@ -243,7 +261,7 @@ def run_task(name, a, out: Path):
         results[m] = dict(final_loss=r.best_val, env_steps=r.env_steps, wall_s=r.wall_s, stopped=r.stopped,
                           iterations=len(r.history), compile_s=r.compile_s, eval_s=r.eval_s, warmup_s=r.warmup_s,
                           total_s=time.perf_counter() - t0)
-        if m == "many":
+        if method_of(m) == "many":
             results[m]["learner_val"] = list(map(float, r.final_val))
         print(f"  {m:9s} val {r.best_val:.5g} after {r.env_steps:.3g} env-steps, {r.wall_s:.1f} s "
               f"({len(r.history)} it, {r.stopped}; compile {r.compile_s:.1f} s, warm-up {r.warmup_s:.1f} s)",
@@ -252,7 +270,7 @@ def run_task(name, a, out: Path):
     # targets and equal-budget reads (from the runs' snapshots: the best answer within a budget)
     bb = [m for m in BLACKBOX if m in runs]
     target = min((runs[m].best_val for m in bb), default=None)
-    gm = min((m for m in GRADIENT if m in runs), key=lambda m: runs[m].best_val, default=None)
+    gm = min((m for m in runs if method_of(m) in GRADIENT), key=lambda m: runs[m].best_val, default=None)
     vecs, labels = [], []
     for m in ([m for m in ("default",) if m in results] + list(runs)):
         vecs.append(x0 if m == "default" else runs[m].x)
@@ -283,10 +301,13 @@ def run_task(name, a, out: Path):
     pol_name = {"gains": None, "schedule": "schedule", "mlp": "mlp"}[a.params]
     for (m, tag), v in zip(labels, vecs):
         if tag == "final":
-            tuning.save_gains(tdir / f"{m}_params.json", space.constrain(space.unravel(jnp.asarray(v))), policy=pol_name,
+            tuning.save_gains(tdir / f"{m.replace(':', '_lr')}_params.json", space.constrain(space.unravel(jnp.asarray(v))), policy=pol_name,
                               meta=dict(task=name, method=m, params=a.params, test_loss=results[m]["test_loss"]))
     curves = {m: dict(zip(("env_steps", "wall_s", "best_val"), map(lambda x: x.tolist(), r.curve("best_val"))))
               for m, r in runs.items()}
+    for m, r in runs.items():  # the iterate's own validation loss (not the best so far) and its training loss
+        curves[m]["val"] = [float(np.nanmin(h["val"])) for h in r.history if "val" in h]
+        curves[m]["train_loss"] = [h["loss"] for h in r.history if "val" in h]
     plot_curves(f"{name} ({a.params}, {d} parameters)", curves, results.get("default", {}).get("final_loss"),
                 out / f"curves_{name}.png")
     return dict(description=desc, params=a.params, remat=ck, solver_grad=a.solver_grad, truncate=a.truncate,
@@ -309,7 +330,7 @@ def plot_curves(title, curves, default_loss, path):
 
     fig, axes = plt.subplots(1, 2, figsize=(11, 4))
     for m, c in curves.items():
-        ls = "-" if m in GRADIENT else "--"
+        ls = "-" if method_of(m) in GRADIENT else "--"
         axes[0].plot(c["env_steps"], c["best_val"], ls, label=m, marker=".")
         axes[1].plot(c["wall_s"], c["best_val"], ls, label=m, marker=".")
     for ax, xl in zip(axes, ("training env-steps", "wall-clock [s] (compile and validation excluded)")):
