@@ -107,8 +107,8 @@ def controller_long_run(n_envs: int = 1024, n_steps: int = 100_000, seed: int = 
     key = jax.random.PRNGKey(seed)
     meas0, cmd0 = _random_inputs(key, n_envs, n, dtype)
     state = ix.init(config, cmd0)
-    acc = dict(nan=jnp.asarray(0), ratio=jnp.asarray(0.0, dtype), rate_excess=jnp.asarray(-jnp.inf, dtype),
-               saturated=jnp.asarray(0))
+    acc = dict(nan=jnp.asarray(0, int), ratio=jnp.asarray(0.0, dtype), rate_excess=jnp.asarray(-jnp.inf, dtype),
+               saturated=jnp.asarray(0, int))  # not weakly typed: the carry the chunk returns (one compile)
     chunk = min(chunk, n_steps)
     if n_steps % chunk:
         raise ValueError(f"n_steps={n_steps} must be a multiple of chunk={chunk}")
