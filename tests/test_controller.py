@@ -12,6 +12,11 @@ from reference_impl import ReferenceController
 jax.config.update("jax_enable_x64", True)
 
 STEP = jax.jit(ix.step, static_argnums=0)
+# the projectors jitted (one compile per shape; eagerly every primitive is dispatched, and compiled, on its own)
+PROJECT_EXACT = jax.jit(ns.project_exact, static_argnums=2)
+PROJECT_EXACT_CHOLESKY = jax.jit(ns.project_exact_cholesky, static_argnums=2)
+PROJECT_DYNAMIC = jax.jit(ns.project_dynamic, static_argnums=3)
+PROJECTOR_EXACT = jax.jit(ns.projector_exact)
 
 
 def rand_quat(rng, scale=None):
@@ -218,7 +223,7 @@ def test_batched_equals_per_robot_and_vmap():
     m, c = to_ix(meas, cmd)
     state = ix.init(cfg, c)
     tau_b, state_b, _ = STEP(cfg, state, m, c)
-    tau_v, state_v, _ = jax.vmap(lambda s, mm, cc: ix.step(cfg, s, mm, cc))(state, m, c)
+    tau_v, state_v, _ = jax.jit(jax.vmap(lambda s, mm, cc: ix.step(cfg, s, mm, cc)))(state, m, c)
     np.testing.assert_allclose(tau_b, tau_v, rtol=1e-13, atol=1e-13)
     for i in range(12):
         sl = lambda t: jax.tree_util.tree_map(lambda x: x[i], t)  # noqa: E731
@@ -308,10 +313,10 @@ def test_gradients_finite_at_edge_cases():
             tau, _, _ = ix.step(cfg_, s, m, c)
             return jnp.sum(tau ** 2) + jnp.sum(tau)
         args = (jnp.zeros(6), jnp.array([0.1, 0, 0.4]), jnp.array([1.0, 0, 0, 0]), jnp.ones(6))
-        grads = jax.grad(loss, argnums=(0, 1, 2, 3))(*args)
+        grads = jax.jit(jax.grad(loss, argnums=(0, 1, 2, 3)))(*args)
         for g in grads:
             assert np.all(np.isfinite(np.asarray(g))), (cfg_.nullspace, grads)
-        tau, _, _ = ix.step(cfg_, ix.init(cfg_, ix.Command.hold(m, stiffness=0.0)), m, ix.Command.hold(m))
+        tau, _, _ = STEP(cfg_, ix.init(cfg_, ix.Command.hold(m, stiffness=0.0)), m, ix.Command.hold(m))
         assert np.all(np.isfinite(np.asarray(tau)))
 
 
@@ -346,7 +351,7 @@ def test_exact_projector_annihilates_task_space():
         for singular in (False, True):
             J = jnp.asarray(rand_case(rng, n, singular=singular)[0]["jacobian"])
             tau0 = jnp.asarray(rng.normal(size=n))
-            N = np.asarray(ns.projector_exact(J))
+            N = np.asarray(PROJECTOR_EXACT(J))
             # the orthogonal projector onto null(J): trace = dimension of the nullspace = n - rank J
             rank = np.linalg.matrix_rank(np.asarray(J), tol=1e-6 * np.linalg.norm(np.asarray(J), 2))
             assert abs(np.trace(N) - (n - rank)) < 1e-9, (n, singular, np.trace(N), rank)
@@ -355,10 +360,10 @@ def test_exact_projector_annihilates_task_space():
             np.testing.assert_allclose(J @ N, 0, atol=1e-7 if singular else 1e-12)
             np.testing.assert_allclose(N @ N, N, atol=1e-12)
             np.testing.assert_allclose(N, N.T, atol=1e-12)
-            t = np.asarray(ns.project_exact(J, tau0, 1e-6))
+            t = np.asarray(PROJECT_EXACT(J, tau0, 1e-6))
             np.testing.assert_allclose(np.asarray(J) @ t, 0, atol=1e-7 if singular else 1e-11)
             # a torque already in the nullspace passes unchanged
-            np.testing.assert_allclose(ns.project_exact(J, jnp.asarray(N @ np.asarray(tau0)), 1e-6),
+            np.testing.assert_allclose(PROJECT_EXACT(J, jnp.asarray(N @ np.asarray(tau0)), 1e-6),
                                        N @ np.asarray(tau0), atol=1e-11)
     # the damped (reference) projector leaks into the task space: what "exact" fixes
     J = jnp.asarray(rand_case(rng, 7)[0]["jacobian"])
@@ -374,7 +379,7 @@ def test_dynamic_projector_leaves_task_acceleration_unchanged():
         M = A @ A.T + n * np.eye(n)
         J = rng.normal(size=(6, n))
         tau0 = rng.normal(size=n)
-        t = np.asarray(ns.project_dynamic(jnp.asarray(J), jnp.asarray(tau0), jnp.asarray(M), 1e-9))
+        t = np.asarray(PROJECT_DYNAMIC(jnp.asarray(J), jnp.asarray(tau0), jnp.asarray(M), 1e-9))
         # the task-space acceleration J M^-1 tau is unchanged by adding the projected torque
         np.testing.assert_allclose(J @ np.linalg.solve(M, t), 0, atol=1e-10)
         # the closed form (Khatib): N^T = I - J^T (J M^-1 J^T)^-1 J M^-1 (the zero map also passes the line above)
@@ -382,12 +387,12 @@ def test_dynamic_projector_leaves_task_acceleration_unchanged():
         NT = np.eye(n) - J.T @ np.linalg.solve(J @ Minv @ J.T, J @ Minv)
         np.testing.assert_allclose(t, NT @ tau0, rtol=1e-9, atol=1e-10)
         # its rank is n - rank J (= 1 here): probing with the basis vectors gives the matrix
-        cols = np.stack([np.asarray(ns.project_dynamic(jnp.asarray(J), jnp.asarray(e), jnp.asarray(M), 1e-9))
+        cols = np.stack([np.asarray(PROJECT_DYNAMIC(jnp.asarray(J), jnp.asarray(e), jnp.asarray(M), 1e-9))
                          for e in np.eye(n)], axis=1)
         assert np.linalg.matrix_rank(cols, tol=1e-8) == n - 6
         # with M = I it is the exact (orthogonal) projector
-        t_id = np.asarray(ns.project_dynamic(jnp.asarray(J), jnp.asarray(tau0), jnp.eye(n), 1e-9))
-        np.testing.assert_allclose(t_id, np.asarray(ns.project_exact(jnp.asarray(J), jnp.asarray(tau0), 1e-9)),
+        t_id = np.asarray(PROJECT_DYNAMIC(jnp.asarray(J), jnp.asarray(tau0), jnp.eye(n), 1e-9))
+        np.testing.assert_allclose(t_id, np.asarray(PROJECT_EXACT(jnp.asarray(J), jnp.asarray(tau0), 1e-9)),
                                    rtol=1e-9, atol=1e-10)
         # and through the controller: tau_nullspace of step() in dynamic mode
     cfg = ix.ControllerConfig(n_joints=7, nullspace="dynamic")
@@ -587,14 +592,14 @@ def test_exact_cholesky_projector_matches_svd_away_from_singularities():
         for _ in range(5):
             J = jnp.asarray(rand_case(rng, n)[0]["jacobian"])
             tau0 = jnp.asarray(rng.normal(size=n) * 10)
-            t_svd = np.asarray(ns.project_exact(J, tau0, 1e-6))
-            t_chol = np.asarray(ns.project_exact_cholesky(J, tau0, 1e-6))
+            t_svd = np.asarray(PROJECT_EXACT(J, tau0, 1e-6))
+            t_chol = np.asarray(PROJECT_EXACT_CHOLESKY(J, tau0, 1e-6))
             np.testing.assert_allclose(t_chol, t_svd, atol=1e-8 * np.linalg.norm(tau0))
             assert np.linalg.norm(np.asarray(J) @ t_chol) < 1e-8 * np.linalg.norm(tau0)
     J = jnp.zeros((6, 7)).at[0, 0].set(1.0)  # rank 1
-    t = np.asarray(ns.project_exact_cholesky(J, jnp.ones(7), 1e-6))
+    t = np.asarray(PROJECT_EXACT_CHOLESKY(J, jnp.ones(7), 1e-6))
     np.testing.assert_allclose(t, [0, 1, 1, 1, 1, 1, 1], atol=1e-9)
-    g = jax.grad(lambda j: jnp.sum(ns.project_exact_cholesky(j, jnp.ones(7), 1e-6) ** 2))(J)
+    g = jax.jit(jax.grad(lambda j: jnp.sum(ns.project_exact_cholesky(j, jnp.ones(7), 1e-6) ** 2)))(J)
     assert np.all(np.isfinite(np.asarray(g)))
     # through the controller: same torque as the SVD solver
     meas, cmd = rand_case(rng)
