@@ -3,14 +3,16 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # tests/reference_impl.py and helpers
 
-# The test files, longest first (file totals of `--durations=0` on the loaded 2-core CPU, 2026-12-16: sim 387 s,
-# controller 295, notebooks 272, tuning 267, distributed 138, kinematics 59, cli 54, measure 34; the rest < 20 each):
+# The test files, longest first (file totals of `--durations=0` of the whole suite on the 2-core CPU, 2026-12-16,
+# after the long_run single-compile and test_controller jit changes, the CPU shared with other work (load ~3, so
+# every file ~2x its unloaded time; the ranking is what matters): sim 452 s, tuning 378, notebooks 330,
+# controller 237, distributed 167, cli 142, kinematics 124, measure 84; the rest < 35 each):
 # with `-n 2 --dist loadfile` the workers take whole files from this queue, long ones first, short ones filling
 # the gaps at the end (xdist's default queues by number of tests: the few-test, long notebooks and distributed
-# files came late). Replaying that run's file times through the scheduler: 847 s instead of 868 s (lower bound
-# 809 s), a small gain. Files not listed keep their order, after these.
-LONGEST_FIRST = ["test_sim.py", "test_controller.py", "test_notebooks.py", "test_tuning.py", "test_distributed.py",
-                 "test_kinematics.py", "test_cli.py", "test_measure.py"]
+# files came late). Replaying these file times through the scheduler: 1078 s with this order, 1079 s with the
+# previous one (lower bound 1073 s). Files not listed keep their order, after these.
+LONGEST_FIRST = ["test_sim.py", "test_tuning.py", "test_notebooks.py", "test_controller.py", "test_distributed.py",
+                 "test_cli.py", "test_kinematics.py", "test_measure.py"]
 
 
 def pytest_configure(config):
