@@ -73,6 +73,9 @@ want wmany_track && part wmany_track ${TS:-360} tune_gains.py --tasks panda_trac
 X14="--n-envs 128 --test-envs 1024 --horizon 300 --popsize 16 --method-time-s 25 --lr 0.2 --truncate 50 --parallel --no-checkpoint --bb-budget-env-steps 28800000"
 want x14_track && part x14_track ${TS:-360} tune_gains.py --tasks panda_track --params gains $X14 --grad-envs 64 --grad-iters 45 --methods default,adam,adam:0.5,cmaes,sep_cmaes,random
 want x14_wipe && part x14_wipe ${TS:-560} tune_gains.py --tasks panda_wipe --params gains $X14 --grad-envs 32 --grad-iters 40 --soft-contact 0.3 --smooth-force --methods ${XW_M:-default,adam,adam_soft,cmaes,sep_cmaes}
+# xproj_track: the 14-gain tracking optimum lies on the box corner (every stiffness at its upper, every damping
+# factor at its lower bound: session 5's CMA-ES answer); adam vs projected adam (adam_proj) side by side
+want xproj_track && part xproj_track ${TS:-330} tune_gains.py --tasks panda_track --params gains $X14 --grad-envs 64 --grad-iters 45 --methods ${XP_M:-default,adam,adam_proj,cmaes,sep_cmaes}
 want x14_iiwa && part x14_iiwa ${TS:-330} tune_gains.py --tasks iiwa_track --params gains $X14 --grad-envs 64 --grad-iters 45 --methods default,adam,cmaes,sep_cmaes,random
 want contact_q && part contact_q ${TS:-420} contact_gradients.py --horizons 50,100,200,300 --variants ${CQ_V:-nominal:0/50,soft_smooth:50} --n-envs 32 --pairs 64
 echo total $SECONDS s

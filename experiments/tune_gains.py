@@ -8,10 +8,15 @@ batch (``--val-envs``, another fixed seed).
 
 Methods (``--methods``):
 
-- ``default``: the hand-set start (no tuning), the floor;
+- ``default``: the start (no tuning), the floor: the hand-set gains, or those of ``--init FILE`` (a warm
+  start, e.g. a gain schedule refined from the best constant gains of an earlier run);
 - ``adam``: stochastic gradients: each iteration draws ``--grad-envs`` fresh randomized envs (new key) and
   takes an optax Adam step with a cosine learning-rate schedule (``--lr`` down to ``--lr / 10``); one
   iteration costs grad-envs x T env-steps (the backward pass costs wall-clock, not env-steps);
+- ``adam_proj``: ``adam`` as projected gradient descent on the bounds (``methods.gradient(projected=True)``: the
+  bounded gains in the box coordinate 4 sigmoid(theta) - 2, clipped to [-2, 2] after each step), so that an
+  optimum on a bound (the 14-gain tracking optimum: every stiffness at its upper, every damping factor at its
+  lower bound) is reached in finite steps, not approached through a saturating sigmoid;
 - ``adam_soft`` (wipe only; needs ``--soft-contact`` and/or ``--smooth-force``): ``adam`` differentiating the
   softened pad model and/or the low-passed force loss, scored like every method on the nominal model and
   loss; with both ``adam`` and ``adam_soft`` in one run the effect of the softening is measured side by side;
@@ -54,9 +59,9 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _tune_tasks import PARAMS, TASKS, build_env, parameterise  # noqa: E402
 
-METHODS = ("default", "adam", "adam_soft", "many", "cmaes", "sep_cmaes", "random", "bo")
+METHODS = ("default", "adam", "adam_proj", "adam_soft", "many", "cmaes", "sep_cmaes", "random", "bo")
 BLACKBOX = ("cmaes", "sep_cmaes", "random", "bo")
-GRADIENT = ("adam", "adam_soft", "many")
+GRADIENT = ("adam", "adam_proj", "adam_soft", "many")
 
 
 def parse(argv=None):
@@ -65,7 +70,7 @@ def parse(argv=None):
     p.add_argument("--tasks", default="panda_track,iiwa_track,panda_wipe")
     p.add_argument("--params", default="gains", choices=PARAMS, help="parameterisation")
     p.add_argument("--knots", type=int, default=16, help="knots of the schedule parameterisation")
-    p.add_argument("--methods", default=",".join(m for m in METHODS if m != "adam_soft"),
+    p.add_argument("--methods", default=",".join(m for m in METHODS if m not in ("adam_soft", "adam_proj")),
                    help="comma-separated; a gradient method may name its own learning rate: adam:0.5")
     p.add_argument("--n-envs", type=int, default=256, help="envs per black-box evaluation (and per validation)")
     p.add_argument("--grad-envs", type=int, default=32, help="fresh envs per gradient step")
@@ -102,6 +107,9 @@ def parse(argv=None):
     p.add_argument("--no-warmup", action="store_true",
                    help="charge each method's first-iteration one-time costs to its wall-clock (default: one "
                         "discarded warm-up update per method, timed apart as warmup_s)")
+    p.add_argument("--init", default=None,
+                   help="start from the gains of a gains file (e.g. a previous run's <task>/cmaes_params.json): the "
+                        "base space's initial gains; a schedule starts with every knot there")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default="out/tune_gains")
     p.add_argument("--quick", action="store_true", help="tiny sizes for a CPU check of the pipeline")
@@ -156,8 +164,8 @@ def make_method(label, a, n_iters, d):
 
     name, _, lr = label.partition(":")
     sched = optax.cosine_decay_schedule(float(lr) if lr else a.lr, max(1, n_iters), alpha=0.1)
-    if name in ("adam", "adam_soft"):
-        return tuning.methods.gradient(optax.adam(sched), name=label)
+    if name in ("adam", "adam_proj", "adam_soft"):
+        return tuning.methods.gradient(optax.adam(sched), name=label, projected=name == "adam_proj")
     if name == "many":
         k = a.learners
         scales = np.geomspace(0.25, 4.0, k) if k > 1 else np.ones(1)
@@ -199,9 +207,17 @@ def run_task(name, a, out: Path):
     import jax.numpy as jnp
 
     from impedax import tuning
+    from impedax.sim.policies import Gains
 
     t_task = time.perf_counter()
     env, base, loss, desc = build_env(name, a.quick)
+    if a.init:  # warm start: the same transforms and bounds, the file's gains as the start ("default" scores it)
+        _, init_gains, meta = tuning.load_policy(a.init)
+        if not isinstance(init_gains, Gains):
+            raise SystemExit(f"--init {a.init}: needs a file of constant Gains, got {type(init_gains).__name__}")
+        if meta.get("task") not in (None, name):
+            print(f"  note: --init file was tuned on {meta.get('task')!r}, this task is {name!r}", flush=True)
+        base = base.with_initial(init_gains)
     horizon_s = a.horizon * env.control_dt
     space, policy = parameterise(a.params, base, horizon_s, a.knots, a.seed)
     ck = a.remat if a.remat else not a.no_checkpoint
@@ -310,7 +326,7 @@ def run_task(name, a, out: Path):
         curves[m]["train_loss"] = [h["loss"] for h in r.history if "val" in h]
     plot_curves(f"{name} ({a.params}, {d} parameters)", curves, results.get("default", {}).get("final_loss"),
                 out / f"curves_{name}.png")
-    return dict(description=desc, params=a.params, remat=ck, solver_grad=a.solver_grad, truncate=a.truncate,
+    return dict(description=desc, params=a.params, init=a.init, remat=ck, solver_grad=a.solver_grad, truncate=a.truncate,
                 parallel_windows=par, soft_contact=a.soft_contact,
                 smooth_force=a.smooth_force, n_params=d, horizon=a.horizon, grad_envs=a.grad_envs,
                 n_envs=a.n_envs, test_envs=a.test_envs, budget_env_steps=G, bb_budget_env_steps=BB,

@@ -90,6 +90,23 @@ def test_space_pytrees_schedule_mlp_and_flat_view():
         tuning.Space(g, (tuning.Free(), tuning.Free()))
 
 
+def test_space_with_initial_warm_starts_the_same_space():
+    sp = tuning.gains_space(Gains.default())
+    g = Gains.default(translational=2000.0)
+    warm = sp.with_initial(g)
+    np.testing.assert_allclose(warm.constrain(warm.init()).stiffness, g.stiffness, rtol=1e-6)
+    np.testing.assert_array_equal(warm.bounds()[0], sp.bounds()[0])
+    v = sp.ravel(sp.init()) + 0.7  # the same map from unconstrained to physical parameters
+    np.testing.assert_allclose(warm.constrain(warm.unravel(v)).stiffness, sp.constrain(sp.unravel(v)).stiffness)
+    assert warm.size == sp.size and not np.allclose(warm.ravel(warm.init()), sp.ravel(sp.init()))
+    sched = tuning.schedule_space(warm, 4, 0.3)  # every knot at the warm start
+    np.testing.assert_allclose(sched.constrain(sched.init()).knots.stiffness, np.stack([g.stiffness] * 4), rtol=1e-6)
+    with pytest.raises(ValueError, match="outside the bounds"):
+        sp.with_initial(Gains.default(translational=1e5))
+    with pytest.raises(ValueError, match="structure"):
+        sp.with_initial((g, g))
+
+
 def test_force_smooth_is_the_force_term_of_a_low_passed_force():
     T, B = 200, 2
     ctx = tuning.LossContext(dt=0.001, tau_max=jnp.ones((1, 7)), delta_tau_max=1.0, force_tau=0.02)
@@ -300,6 +317,54 @@ def test_driver_budget_history_validation_and_snapshots():
     assert res.stopped == "time" and len(res.history) == 1 and np.isnan(res.best_val)
     with pytest.raises(ValueError, match="budget"):
         tuning.run(tuning.methods.gradient(), prob)
+
+
+class _CornerQuadratic(_NoisyQuadratic):
+    """Optimum beyond the upper bound of elements 0, 1 (log x -> log 100, bound 10), inside for element 2
+    (x = 2), and at y = 10 for a Softplus(0, 50) element started at its bound 0 (a zero stiffness)."""
+
+    def __init__(self):
+        super().__init__()
+        self.space = tuning.Space((jnp.ones(3), jnp.asarray(0.0)), (tuning.LogScale(0.1, 10.0), tuning.Softplus(0.0, 50.0)))
+
+    def rollout_loss(self, theta, state):
+        x, y = self.space.constrain(theta)
+        target = jnp.log(jnp.asarray([100.0, 100.0, 2.0]))
+        return jnp.sum((jnp.log(x) - target) ** 2) + (y - 10.0) ** 2 * 0.01 + 0.0 * jnp.sum(state.shift), \
+            {"q": jnp.asarray(0.0)}
+
+
+def test_projected_gradient_reaches_bounds_in_finite_steps():
+    obj = _CornerQuadratic()
+    assert obj.space.box_mask().tolist() == [True] * 4
+    assert tuning.gains_space().box_mask().all() and not tuning.Space(jnp.zeros(2), tuning.Free()).box_mask().any()
+    prob = tuning.Problem(obj, batch_size=2)
+    val = obj.env.reset(jax.random.PRNGKey(9), 2)
+    x = {}
+    for proj in (False, True):
+        res = tuning.run(tuning.methods.gradient(optax.adam(0.1), projected=proj), prob, max_iters=80, validation=val)
+        x[proj], y = obj.space.constrain(obj.space.unravel(res.x))
+        np.testing.assert_allclose(x[proj][2], 2.0, rtol=2e-2)  # the interior optimum either way
+        if proj:  # on the bound, and away from the zero bound to the interior optimum
+            np.testing.assert_allclose(x[proj][:2], 10.0, rtol=1e-4)
+            np.testing.assert_allclose(float(y), 10.0, rtol=0.05)
+        else:  # the sigmoid approaches the bound only asymptotically and leaves theta = logit(1e-6) slowly
+            assert np.all(x[proj][:2] < 9.9) and float(y) < 8.0
+    # one plain SGD step: z moves by -lr dL/dz (forward differences of L(theta(z)) at z0: y's z0 is on the box's
+    # edge, where a central difference would reach outside), then stays in the box
+    from impedax.tuning.methods import _from_box
+
+    meth = tuning.methods.gradient(optax.sgd(1e-3), clip_norm=None, projected=True)
+    s0 = meth.init(prob, obj.space.ravel(obj.space.init()), jax.random.PRNGKey(0))
+    s1, _ = meth.update(prob, s0, jax.random.PRNGKey(1))
+    mask = jnp.asarray(obj.space.box_mask())
+    f = lambda z: float(obj.rollout_loss(obj.space.unravel(_from_box(z, mask)), val)[0])  # noqa: E731
+    z0, h = np.asarray(s0["z"]), 1e-7
+    fd = np.asarray([(f(z0 + h * e) - f(z0)) / h for e in np.eye(z0.size)])
+    np.testing.assert_allclose((z0 - np.asarray(s1["z"])) / 1e-3, fd, rtol=1e-4, atol=1e-5)
+    big = tuning.methods.gradient(optax.sgd(100.0), clip_norm=None, projected=True)
+    s2, _ = big.update(prob, big.init(prob, obj.space.ravel(obj.space.init()), None), jax.random.PRNGKey(1))
+    assert np.all(np.abs(np.asarray(s2["z"])) <= 2.0) and np.any(np.abs(np.asarray(s2["z"])) == 2.0)
 
 
 def test_driver_warmup_is_timed_apart_and_leaves_the_run_unchanged():

@@ -26,6 +26,8 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from impedax.tuning.params import EDGE
+
 
 @dataclasses.dataclass(frozen=True)
 class Method:
@@ -55,7 +57,7 @@ def _chain(optimizer, clip_norm):
 
 
 def gradient(optimizer: Optional[optax.GradientTransformation] = None, clip_norm: Optional[float] = 1.0,
-             batch_size: Optional[int] = None, name: str = "adam") -> Method:
+             batch_size: Optional[int] = None, name: str = "adam", projected: bool = False) -> Method:
     """Stochastic gradient descent with any optax optimizer (schedules included: ``optax.adam(
     optax.cosine_decay_schedule(0.3, 200))``), reverse mode through the MJX rollout.
 
@@ -63,26 +65,65 @@ def gradient(optimizer: Optional[optax.GradientTransformation] = None, clip_norm
     ``batch_size`` envs (default: the problem's B), independent of the validation batch. Non-finite gradient
     entries are zeroed; one iteration costs B x T env-steps (the backward pass costs wall-clock only; 2 x B x T
     with time-parallel windows, ``Objective(parallel=True)``).
+
+    ``projected``: projected gradient descent on the two-sided bounds. A sigmoid transform (``LogScale``,
+    ``Bounded``, ``Softplus(lo, hi)``: :meth:`Space.box_mask`) reaches its bound only as theta -> +-inf, where its
+    derivative vanishes, so plain descent approaches an optimum on a bound asymptotically (the 14-gain tracking
+    optimum has every stiffness at its upper and every damping factor at its lower bound). With
+    ``projected=True`` those elements are optimised in the box coordinate ``z = 4 sigmoid(theta) - 2`` in
+    [-2, 2] (slope 1 at theta = 0: the same step sizes near the middle of the range), clipped to the box after
+    every step (so a bound is reached in finite steps and left again when the gradient turns), with the chain
+    rule's gradient ``dL/dz = dL/dtheta / (4 sigmoid'(theta))``; the other elements are unchanged.
     """
     opt = _chain(optimizer, clip_norm)
     step = jax.jit(lambda g, s, x: _apply(opt, g, s, x))
+    masks = {}
+
+    def mask_of(problem):
+        key = id(problem.space)
+        if key not in masks:
+            masks[key] = jnp.asarray(problem.space.box_mask() if projected else
+                                     np.zeros(problem.space.size, bool))
+        return masks[key]
 
     def init(problem, x0, key):
         x = jnp.asarray(x0, jnp.result_type(float))
-        return dict(x=x, opt=opt.init(x))
+        z = _to_box(x, mask_of(problem))
+        return dict(x=x, z=z, opt=opt.init(z))
 
     def update(problem, state, key):
         sp, obj = problem.space, problem.objective
         st = problem.draw(key, batch_size)
         (loss, terms), grad = obj.value_and_grad(sp.unravel(state["x"]), st)
         g = sp.ravel(grad)
-        x, o = step(g, state["opt"], state["x"])
+        m = mask_of(problem)
+        z, o = _box_step(step, g, state, m) if projected else step(g, state["opt"], state["z"])
+        x = _from_box(z, m) if projected else z
         gnorm = float(jnp.linalg.norm(g))
-        return dict(x=x, opt=o), dict(loss=float(loss), env_steps=problem.gradient_env_steps(st.time.shape[0]),
-                                      grad_norm=gnorm, terms={k: float(v) for k, v in terms.items()})
+        return dict(x=x, z=z, opt=o), dict(loss=float(loss), env_steps=problem.gradient_env_steps(st.time.shape[0]),
+                                           grad_norm=gnorm, terms={k: float(v) for k, v in terms.items()})
 
     return Method(name, init, update, lambda p: p.gradient_env_steps(batch_size or p.batch_size),
                   lambda s: s["x"][None])
+
+
+@jax.jit
+def _to_box(theta, mask):
+    return jnp.where(mask, 4.0 * jax.nn.sigmoid(theta) - 2.0, theta)
+
+
+@jax.jit
+def _from_box(z, mask):
+    u = jnp.clip((z + 2.0) / 4.0, EDGE, 1.0 - EDGE)
+    return jnp.where(mask, jnp.log(u) - jnp.log1p(-u), z)
+
+
+def _box_step(step, g_theta, state, mask):
+    """One optimizer step in the box coordinates z, then the projection onto [-2, 2] (masked elements)."""
+    u = jnp.clip((state["z"] + 2.0) / 4.0, EDGE, 1.0 - EDGE)  # = sigmoid(theta) of the current x
+    g_z = jnp.where(mask, g_theta / (4.0 * u * (1.0 - u)), g_theta)
+    z, o = step(g_z, state["opt"], state["z"])
+    return jnp.where(mask, jnp.clip(z, -2.0, 2.0), z), o
 
 
 def _apply(opt, g, opt_state, x):

@@ -38,6 +38,8 @@ class Transform:
     """A map from an unconstrained real ``theta`` to a parameter value ``x`` (elementwise)."""
 
     tuned = True
+    #: ``forward`` is a function of ``sigmoid(theta)`` (a two-sided bound): see :meth:`Space.box_mask`
+    sigmoid_box = False
 
     def forward(self, theta):
         raise NotImplementedError
@@ -53,6 +55,10 @@ class Transform:
         """Bounds of each of the ``n`` elements of a leaf: two (n,) arrays."""
         lo, hi = self.bounds()
         return np.full(n, lo, float), np.full(n, hi, float)
+
+    def element_sigmoid_box(self, n: int):
+        """(n,) bools: which elements of a leaf are :attr:`sigmoid_box` elements."""
+        return np.full(n, bool(self.sigmoid_box))
 
 
 def _logit(u):
@@ -74,6 +80,7 @@ class LogScale(Transform):
 
     lo: float
     hi: float
+    sigmoid_box = True
 
     def __post_init__(self):
         lo, hi = _check(self.lo, self.hi, "LogScale", positive=True)
@@ -99,6 +106,7 @@ class Bounded(Transform):
 
     lo: float
     hi: float
+    sigmoid_box = True
 
     def __post_init__(self):
         if math.isinf(_check(self.lo, self.hi, "Bounded")[1]) or math.isinf(self.lo):
@@ -127,6 +135,10 @@ class Softplus(Transform):
 
     def __post_init__(self):
         _check(self.lo, self.hi, "Softplus")
+
+    @property
+    def sigmoid_box(self):
+        return self.hi is not None
 
     def forward(self, theta):
         if self.hi is None:
@@ -232,6 +244,21 @@ class Space:
         """``theta`` of the initial parameters."""
         return self.unconstrain(self.initial)
 
+    @property
+    def transforms(self):
+        """The transforms as a pytree of the parameters' structure (one :class:`Transform` per leaf)."""
+        return jax.tree_util.tree_unflatten(self._treedef, self._transforms)
+
+    def with_initial(self, initial) -> "Space":
+        """The same space (transforms, bounds, fixed leaves) started at ``initial``: e.g. warm-starting a
+        tuning run from a previous run's answer. ``ValueError`` if ``initial`` has another structure or a
+        tuned leaf outside its bounds."""
+        try:
+            self._treedef.flatten_up_to(initial)
+        except (ValueError, TypeError) as e:
+            raise ValueError(f"with_initial: the parameters' structure differs from the space's: {e}") from e
+        return Space(initial, self.transforms)
+
     # ------------------------------------------------------------------------------------ flat views
 
     def ravel(self, theta) -> Array:
@@ -241,6 +268,13 @@ class Space:
     def unravel(self, vec):
         """``theta`` from a flat (size,) vector (traceable; vmap it for a population)."""
         return self._unravel(vec)
+
+    def box_mask(self) -> np.ndarray:
+        """(size,) bools over the flat vector: True where the element's transform is a function of
+        ``sigmoid(theta)`` (two-sided bounds: :class:`LogScale`, :class:`Bounded`, :class:`Softplus` with
+        ``hi``), which a bound reaches only as ``theta -> +-inf`` (``methods.gradient(projected=True)``)."""
+        return np.concatenate([self._transforms[i].element_sigmoid_box(int(np.size(self._leaves_x[i])))
+                               for i in self._tuned])
 
     def bounds(self):
         """Per-element bounds of the physical parameters of the tuned leaves (flat, ``(lo, hi)`` arrays)."""
@@ -305,6 +339,12 @@ class _PerElement(Transform):
         return (np.tile(np.asarray([x[0] for x in b], float), n // m),
                 np.tile(np.asarray([x[1] for x in b], float), n // m))
 
+    def element_sigmoid_box(self, n: int):
+        m = len(self.parts)
+        if n % m:
+            raise ValueError(f"per_element: {m} transforms for a leaf of {n} elements")
+        return np.tile(np.asarray([bool(t.sigmoid_box) for t in self.parts]), n // m)
+
 
 def per_element(parts) -> Transform:
     """A transform of a 1-D leaf given one :class:`Transform` per element."""
@@ -317,5 +357,4 @@ def schedule_space(base: Space, n_knots: int = 16, duration: float = 1.0) -> Spa
     and bounds (e.g. :func:`gains_space`): ``n_knots`` x ``base.size`` parameters; the duration is fixed."""
     from impedax.sim.policies import GainSchedule
 
-    transforms = jax.tree_util.tree_unflatten(base._treedef, base._transforms)
-    return Space(GainSchedule.constant(base.initial, n_knots, duration), GainSchedule(transforms, Fixed()))
+    return Space(GainSchedule.constant(base.initial, n_knots, duration), GainSchedule(base.transforms, Fixed()))
