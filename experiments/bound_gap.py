@@ -1,0 +1,105 @@
+"""Is a gradient method's shortfall the bounds? Re-score tuned gains on the C engine with the elements near a bound
+snapped onto it.
+
+The 14-gain tracking optimum found by CMA-ES lies on the corner of the gains box (every stiffness at its upper
+bound, every damping factor at its lower one). The gains spaces map the unconstrained parameters through a
+sigmoid, which reaches a bound only as theta -> +-inf, so a gradient method approaches such an optimum only
+asymptotically. This script scores, on MuJoCo's C engine (CPU) with the test envs of ``tune_gains.py`` (seeds
+10 000 + i, ``--chunks`` x ``--n-envs``), each ``<method>_params.json`` of a ``tune_gains.py`` run and the
+gradient method's answer with every tuned element whose sigmoid coordinate ``u`` is within ``--snap`` of 0 or 1
+moved onto that bound. If the snapped answer matches the best black-box one, the gap was the bounds (which
+``methods.gradient(projected=True)`` reaches in finite steps), not the gradient's direction.
+
+    python experiments/bound_gap.py --run experiments/results/gpu/2026-12-16-s5/w14_track \\
+        --out experiments/results/cpu/bound_gap
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _tune_tasks import build_env, controller  # noqa: E402
+
+
+def parse(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--run", required=True, help="a tune_gains.py output folder (results.json, <task>/*_params.json)")
+    p.add_argument("--task", default=None, help="task of the run (default: its only one)")
+    p.add_argument("--gradient", default="adam", help="the gradient method whose answer is snapped")
+    p.add_argument("--snap", type=float, default=0.05, help="snap elements with u < snap or u > 1 - snap")
+    p.add_argument("--n-envs", type=int, default=128)
+    p.add_argument("--chunks", type=int, default=2, help="test chunks of --n-envs (seeds 10000 + i)")
+    p.add_argument("--horizon", type=int, default=300)
+    p.add_argument("--out", default="out/bound_gap")
+    return p.parse_args(argv)
+
+
+def snapped(space, theta_vec, snap):
+    """(flat vector with near-bound sigmoid elements moved onto the bound, indices moved)."""
+    import jax
+
+    u = np.asarray(jax.nn.sigmoid(np.asarray(theta_vec, float)))
+    mask = space.box_mask()
+    lo, hi = (u < snap) & mask, (u > 1 - snap) & mask
+    v = np.array(theta_vec, float)
+    v[lo], v[hi] = -13.8, 13.8  # logit(1e-6): the Space's EDGE, the bound to 1e-6 of its range
+    return v, np.flatnonzero(lo | hi).tolist()
+
+
+def main(argv=None):
+    a = parse(argv)
+    import jax
+    import jax.numpy as jnp
+
+    from impedax import tuning
+    from impedax.sim import rollout, tasks
+    from impedax.tuning.losses import LossContext
+
+    run = Path(a.run)
+    res = json.loads((run / "results.json").read_text())
+    task = a.task or next(iter(res["tasks"]))
+    e = tasks.get(task)
+    robot = e.load_robot()
+    env = e.make_env(robot, backend="mujoco", controller=controller(robot, False))
+    loss, space = e.loss(), build_env(task, False)[1]
+    states = [env.reset(jax.random.PRNGKey(10_000 + i), a.n_envs) for i in range(a.chunks)]
+    tau_max = jnp.asarray(np.stack([np.asarray(arm.tau_max, float) for arm in env.arms]))
+
+    def score(gains):
+        out = []
+        for st in states:
+            _, traj, _ = rollout(env, st, params=gains, n_steps=a.horizon, record=loss.records, metrics=False)
+            ctx = LossContext(dt=env.control_dt, tau_max=tau_max, delta_tau_max=env.config.delta_tau_max,
+                              tau0=st.controller.tau)
+            out.append(np.atleast_1d(np.asarray(loss(traj, ctx)[0])))
+        return float(np.mean(np.concatenate(out)))
+
+    rows, t0 = {}, time.perf_counter()
+    for f in sorted((run / task).glob("*_params.json")):
+        m = f.name[: -len("_params.json")]
+        _, g, _ = tuning.load_policy(f)
+        rows[m] = dict(c_engine_loss=score(g), gpu_test_loss=res["tasks"][task]["methods"].get(m, {}).get("test_loss"))
+        print(f"  {m:12s} C engine {rows[m]['c_engine_loss']:.4f}  (tune_gains test {rows[m]['gpu_test_loss']})", flush=True)
+    _, g, _ = tuning.load_policy(run / task / f"{a.gradient}_params.json")
+    v, moved = snapped(space, space.ravel(space.unconstrain(g)), a.snap)
+    gs = space.constrain(space.unravel(jnp.asarray(v)))
+    key = f"{a.gradient}, snapped to the bounds"
+    rows[key] = dict(c_engine_loss=score(gs), moved_elements=moved)
+    print(f"  {key}: C engine {rows[key]['c_engine_loss']:.4f} ({len(moved)} of {space.size} elements moved)", flush=True)
+    out = Path(a.out)
+    out.mkdir(parents=True, exist_ok=True)
+    doc = dict(args=vars(a), task=task, n_test_envs=a.n_envs * a.chunks, rows=rows, wall_s=time.perf_counter() - t0)
+    (out / "bound_gap.json").write_text(json.dumps(doc, indent=1))
+    print(f"wrote {out / 'bound_gap.json'}")
+    return doc
+
+
+if __name__ == "__main__":
+    sys.exit(0 if main() else 1)
