@@ -362,6 +362,13 @@ def test_projected_gradient_reaches_bounds_in_finite_steps():
     z0, h = np.asarray(s0["z"]), 1e-7
     fd = np.asarray([(f(z0 + h * e) - f(z0)) / h for e in np.eye(z0.size)])
     np.testing.assert_allclose((z0 - np.asarray(s1["z"])) / 1e-3, fd, rtol=1e-4, atol=1e-5)
+    # K learners in one program, each projected
+    res = tuning.run(tuning.methods.many(2, optax.adam(0.1), lr_scales=[1.0, 0.5], projected=True), prob, max_iters=80,
+                     validation=val)
+    xm, ym = obj.space.constrain(obj.space.unravel(res.x))
+    np.testing.assert_allclose(xm[:2], 10.0, rtol=1e-4)
+    np.testing.assert_allclose(xm[2], 2.0, rtol=2e-2)
+    np.testing.assert_allclose(float(ym), 10.0, rtol=0.05)
     big = tuning.methods.gradient(optax.sgd(100.0), clip_norm=None, projected=True)
     s2, _ = big.update(prob, big.init(prob, obj.space.ravel(obj.space.init()), None), jax.random.PRNGKey(1))
     assert np.all(np.abs(np.asarray(s2["z"])) <= 2.0) and np.any(np.abs(np.asarray(s2["z"])) == 2.0)

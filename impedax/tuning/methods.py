@@ -77,19 +77,12 @@ def gradient(optimizer: Optional[optax.GradientTransformation] = None, clip_norm
     """
     opt = _chain(optimizer, clip_norm)
     step = jax.jit(lambda g, s, x: _apply(opt, g, s, x))
-    masks = {}
-
-    def mask_of(problem):
-        key = id(problem.space)
-        if key not in masks:
-            masks[key] = jnp.asarray(problem.space.box_mask() if projected else
-                                     np.zeros(problem.space.size, bool))
-        return masks[key]
+    mask_of = _mask_cache(projected)
 
     def init(problem, x0, key):
         x = jnp.asarray(x0, jnp.result_type(float))
         z = _to_box(x, mask_of(problem))
-        return dict(x=x, z=z, opt=opt.init(z))
+        return dict(x=_from_box(z, mask_of(problem)) if projected else x, z=z, opt=opt.init(z))
 
     def update(problem, state, key):
         sp, obj = problem.space, problem.objective
@@ -97,7 +90,8 @@ def gradient(optimizer: Optional[optax.GradientTransformation] = None, clip_norm
         (loss, terms), grad = obj.value_and_grad(sp.unravel(state["x"]), st)
         g = sp.ravel(grad)
         m = mask_of(problem)
-        z, o = _box_step(step, g, state, m) if projected else step(g, state["opt"], state["z"])
+        z, o = step(_grad_in_box(g, state["z"], m) if projected else g, state["opt"], state["z"])
+        z = _project(z, m) if projected else z
         x = _from_box(z, m) if projected else z
         gnorm = float(jnp.linalg.norm(g))
         return dict(x=x, z=z, opt=o), dict(loss=float(loss), env_steps=problem.gradient_env_steps(st.time.shape[0]),
@@ -118,12 +112,30 @@ def _from_box(z, mask):
     return jnp.where(mask, jnp.log(u) - jnp.log1p(-u), z)
 
 
-def _box_step(step, g_theta, state, mask):
-    """One optimizer step in the box coordinates z, then the projection onto [-2, 2] (masked elements)."""
-    u = jnp.clip((state["z"] + 2.0) / 4.0, EDGE, 1.0 - EDGE)  # = sigmoid(theta) of the current x
-    g_z = jnp.where(mask, g_theta / (4.0 * u * (1.0 - u)), g_theta)
-    z, o = step(g_z, state["opt"], state["z"])
-    return jnp.where(mask, jnp.clip(z, -2.0, 2.0), z), o
+@jax.jit
+def _grad_in_box(g_theta, z, mask):
+    """dL/dz = dL/dtheta dtheta/dz of the masked elements (theta = logit((z + 2) / 4))."""
+    u = jnp.clip((z + 2.0) / 4.0, EDGE, 1.0 - EDGE)  # = sigmoid(theta) of the current parameters
+    return jnp.where(mask, g_theta / (4.0 * u * (1.0 - u)), g_theta)
+
+
+@jax.jit
+def _project(z, mask):
+    """The projection onto the box: masked elements clipped to [-2, 2]."""
+    return jnp.where(mask, jnp.clip(z, -2.0, 2.0), z)
+
+
+def _mask_cache(projected):
+    """``problem -> (size,)`` bool mask of the elements descended in box coordinates (none unless projected)."""
+    masks = {}
+
+    def mask_of(problem):
+        key = id(problem.space)
+        if key not in masks:
+            masks[key] = jnp.asarray(problem.space.box_mask() if projected else np.zeros(problem.space.size, bool))
+        return masks[key]
+
+    return mask_of
 
 
 def _apply(opt, g, opt_state, x):
@@ -133,7 +145,7 @@ def _apply(opt, g, opt_state, x):
 
 def many(k: int, optimizer: Optional[optax.GradientTransformation] = None, lr_scales: Optional[Sequence[float]] = None,
          init_spread: float = 0.0, clip_norm: Optional[float] = 1.0, batch_size: Optional[int] = None,
-         name: str = "many") -> Method:
+         name: str = "many", projected: bool = False) -> Method:
     """K independent gradient learners in one compiled iteration (``vmap`` over learners).
 
     Learner i draws its own env batch (fresh envs; from ``problem.variants[i]`` when the problem has task
@@ -141,7 +153,7 @@ def many(k: int, optimizer: Optional[optax.GradientTransformation] = None, lr_sc
     ``lr_scales[i]`` (a factor on the optimizer's update, i.e. on its learning rate), by their start
     (``x0`` plus ``init_spread`` x N(0, 1) for learners 1..K-1, from the init key: seeds) and by their
     env draws. One iteration costs K x B x T env-steps. :func:`impedax.tuning.driver.run` scores all K
-    on the validation batch and returns the best.
+    on the validation batch and returns the best. ``projected``: as :func:`gradient`'s, per learner.
     """
     k = int(k)
     if k < 1:
@@ -156,20 +168,26 @@ def many(k: int, optimizer: Optional[optax.GradientTransformation] = None, lr_sc
         return optax.apply_updates(x, jax.tree_util.tree_map(lambda u: scale * u, updates)), s
 
     step = jax.jit(jax.vmap(one))
+    mask_of = _mask_cache(projected)
 
     def init(problem, x0, key):
         x0 = jnp.asarray(x0, jnp.result_type(float))
         noise = jax.random.normal(key, (k,) + x0.shape, x0.dtype).at[0].set(0.0)
         xs = x0[None] + init_spread * noise
-        return dict(x=xs, opt=jax.vmap(opt.init)(xs))
+        zs = _to_box(xs, mask_of(problem))
+        return dict(x=_from_box(zs, mask_of(problem)) if projected else xs, z=zs, opt=jax.vmap(opt.init)(zs))
 
     def update(problem, state, key):
         st = problem.draw_many(key, k, batch_size)
         (losses, terms), grads = problem.objective.many_value_and_grad(state["x"], st)
-        x, o = step(grads, state["opt"], state["x"], scales.astype(state["x"].dtype))
+        m = mask_of(problem)
+        g = _grad_in_box(grads, state["z"], m) if projected else grads
+        z, o = step(g, state["opt"], state["z"], scales.astype(state["z"].dtype))
+        z = _project(z, m) if projected else z
+        x = _from_box(z, m) if projected else z
         losses = np.asarray(losses, float)
         best = float(np.nanmin(losses)) if np.any(np.isfinite(losses)) else float("nan")
-        return dict(x=x, opt=o), dict(loss=best, losses=losses.tolist(),
+        return dict(x=x, z=z, opt=o), dict(loss=best, losses=losses.tolist(),
                                       env_steps=k * problem.gradient_env_steps(st.time.shape[1]),
                                       grad_norm=np.linalg.norm(np.asarray(grads), axis=-1).tolist())
 
