@@ -46,6 +46,7 @@ def test_version(capsys):
     (["tune", "--eval-envs", "-1"], "--eval-envs must be >= 0"),
     (["tune", "--parallel"], "--parallel needs --truncate"),
     (["tune", "--parallel", "--truncate", "7", "--steps", "30"], "--truncate 7 must divide --steps 30"),
+    (["tune", "--method", "cmaes", "--projected"], "--projected is for the gradient methods"),
     (["demo", "--delta-tau-max", "0"], "--delta-tau-max: expected a finite number > 0"),
 ])
 def test_bad_arguments_exit_2(argv, msg, capsys):
@@ -251,8 +252,8 @@ def test_tune_command_wiring(tmp_path, monkeypatch, capsys):
 
     seen = {}
 
-    def fake_tune(objective, states, optimizer, n_iters, patience, progress, out_dir):
-        seen.update(n_steps=objective.n_steps, backend=objective.env.backend, iters=objective.env.model.opt.iterations,
+    def fake_tune(objective, states, optimizer, n_iters, patience, progress, out_dir, projected):
+        seen.update(projected=projected, n_steps=objective.n_steps, backend=objective.env.backend, iters=objective.env.model.opt.iterations,
                     truncate=objective.truncate, parallel=objective.parallel,
                     batch=int(states.time.shape[0]), n_iters=n_iters,
                     k0=np.asarray(objective.space.constrain(objective.space.init()).stiffness))
@@ -265,8 +266,9 @@ def test_tune_command_wiring(tmp_path, monkeypatch, capsys):
     monkeypatch.setattr(tuning, "tune", fake_tune)
     out = tmp_path / "tune"
     assert cli.main(["tune", "--envs", "2", "--steps", "30", "--iterations", "2", "--stiffness", "300", "30",
-                     "--eval-envs", "2", "--eval-steps", "100", "--truncate", "10", "--parallel", "--out", str(out)]) == 0
-    assert seen["backend"] == "mjx" and seen["iters"] == 1 and seen["n_steps"] == 30 and seen["batch"] == 2
+                     "--eval-envs", "2", "--eval-steps", "100", "--truncate", "10", "--parallel", "--projected",
+                     "--out", str(out)]) == 0
+    assert seen["projected"] and seen["backend"] == "mjx" and seen["iters"] == 1 and seen["n_steps"] == 30 and seen["batch"] == 2
     assert seen["truncate"] == 10 and seen["parallel"]
     assert seen["n_iters"] == 2
     np.testing.assert_allclose(seen["k0"], [300, 300, 300, 30, 30, 30], rtol=1e-5)  # --stiffness is the start

@@ -374,6 +374,21 @@ def test_projected_gradient_reaches_bounds_in_finite_steps():
     assert np.all(np.abs(np.asarray(s2["z"])) <= 2.0) and np.any(np.abs(np.asarray(s2["z"])) == 2.0)
 
 
+def test_tune_projected_reaches_the_bound():
+    sp = tuning.Space(jnp.ones(2), tuning.LogScale(0.1, 10.0))
+
+    class Corner(_Quadratic):  # optimum beyond the upper bound (log x -> log 100) for both elements
+        def value_and_grad(self, theta, state):
+            f = lambda th: (jnp.sum((jnp.log(sp.constrain(th)) - jnp.log(100.0)) ** 2), {"q": jnp.asarray(0.0)})  # noqa: E731
+            return jax.value_and_grad(f, has_aux=True)(theta)
+
+    state = type("S", (), {"time": jnp.zeros(2)})()
+    k = {p: np.asarray(tuning.tune(Corner(sp), state, optax.adam(0.1), n_iters=60, progress=False, projected=p).params)
+         for p in (False, True)}
+    np.testing.assert_allclose(k[True], 10.0, rtol=1e-4)
+    assert np.all(k[False] < 9.9)
+
+
 def test_driver_warmup_is_timed_apart_and_leaves_the_run_unchanged():
     obj = _NoisyQuadratic()
     prob = tuning.Problem(obj, batch_size=8)

@@ -175,6 +175,9 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--parallel", action="store_true",
                    help="with --truncate: the truncation windows side by side (the same gradient, a reverse pass "
                         "--truncate steps long; 2 x envs x steps env-steps per gradient)")
+    t.add_argument("--projected", action="store_true",
+                   help="gradient methods: projected gradient descent on the gains' bounds (an optimum on a bound, "
+                        "e.g. the largest stiffness, is reached in finite steps; tuning.methods.gradient)")
     t.add_argument("--patience", type=_positive_int, default=None, help="early stop after this many iterations "
                    "without a 0.1%% improvement")
     t.add_argument("--eval-envs", type=int, default=16,

@@ -33,7 +33,7 @@ def _run_method(args, tuning, obj, opt, B, val, out):
 
     m = args.method
     if m == "many":
-        meth = tuning.methods.many(8, opt, lr_scales=np.geomspace(0.25, 4.0, 8))
+        meth = tuning.methods.many(8, opt, lr_scales=np.geomspace(0.25, 4.0, 8), projected=args.projected)
     else:
         meth = tuning.METHODS[m](**({} if m == "bo" else dict(popsize=16)))
     r = tuning.run(meth, tuning.Problem(obj, batch_size=B, key=jax.random.PRNGKey(args.seed + 1)), max_iters=args.iterations,
@@ -54,6 +54,8 @@ def run_tune(args) -> int:
         raise UsageError("--parallel needs --truncate K (the window length in steps)")
     if args.parallel and args.steps % args.truncate:
         raise UsageError(f"--parallel: --truncate {args.truncate} must divide --steps {args.steps}")
+    if args.projected and getattr(args, "method", "gradient") not in ("gradient", "many"):
+        raise UsageError(f"--projected is for the gradient methods (gradient, many), not {args.method!r}")
     _setup_jax(args)
     out = _out_dir(args)
     t_start = time.perf_counter()
@@ -88,7 +90,7 @@ def run_tune(args) -> int:
     states = env.reset(jax.random.PRNGKey(args.seed), B)
     if getattr(args, "method", "gradient") == "gradient":
         res = tuning.tune(obj, states, opt, n_iters=args.iterations, patience=args.patience, progress=args.progress,
-                          out_dir=out)
+                          out_dir=out, projected=args.projected)
     else:
         res = _run_method(args, tuning, obj, opt, B, env.reset(jax.random.PRNGKey(args.seed + 500), B), out)
     hist = res.history

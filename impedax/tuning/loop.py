@@ -63,7 +63,7 @@ def tune(objective: Objective, states, optimizer: Optional[optax.GradientTransfo
          n_iters: int = 100, theta0=None, clip_norm: Optional[float] = 1.0, patience: Optional[int] = None,
          min_delta: float = 1e-3, budget_env_steps: Optional[int] = None, progress: bool = True,
          callback: Optional[Callable[[dict], Any]] = None, out_dir: Optional[Union[str, Path]] = None,
-         key=None, time_limit_s: Optional[float] = None, mesh=None) -> TuneResult:
+         key=None, time_limit_s: Optional[float] = None, mesh=None, projected: bool = False) -> TuneResult:
     """Gradient descent on ``objective`` with an optax optimizer.
 
     Args:
@@ -85,6 +85,9 @@ def tune(objective: Objective, states, optimizer: Optional[optax.GradientTransfo
       mesh: a ``jax.sharding.Mesh`` (:func:`impedax.distributed.make_mesh`): every iteration's env batch is
         split over its devices and the parameters replicated, so the batch-mean loss and its gradient are
         reduced across devices by XLA (GSPMD); the batch size must be a multiple of the mesh size.
+      projected: projected gradient descent on the two-sided bounds (as :func:`impedax.tuning.methods.gradient`):
+        the sigmoid-bounded elements are stepped in the box coordinate ``4 sigmoid(theta) - 2`` and clipped to
+        [-2, 2], so an optimum on a bound is reached in finite steps.
 
     The loop is :func:`impedax.tuning.run` (its budget, time limit, early stopping, history and timing) with
     one gradient step per iteration on the ``theta`` pytree; the answer is chosen and early stopping decided
@@ -102,7 +105,8 @@ def tune(objective: Objective, states, optimizer: Optional[optax.GradientTransfo
         raise ValueError("n_iters must be >= 1")
     sp = objective.space
     theta = sp.init() if theta0 is None else theta0
-    opt_state = opt.init(theta)
+    box = _Box(sp) if projected else None
+    opt_state = opt.init(box.to_z(theta) if box else theta)
     key = jax.random.PRNGKey(0) if key is None else key
     draw = states if callable(states) else (lambda i, k: states)
     if mesh is not None:
@@ -130,7 +134,7 @@ def tune(objective: Objective, states, optimizer: Optional[optax.GradientTransfo
 
     # "validation": the scorer reads the training loss (any non-None value turns the driver's selection and
     # early stopping on)
-    r = run(_step_method(objective, opt, draw, first, key, theta, opt_state, scorer),
+    r = run(_step_method(objective, opt, draw, first, key, theta, opt_state, scorer, box),
             Problem(objective, batch_size=max(1, Objective.env_steps(first, 1)), fresh=callable(states)), x0,
             max_iters=n_iters, budget_env_steps=budget_env_steps, time_limit_s=time_limit_s,
             validation="training loss", val_objective=scorer, patience=patience, min_delta=min_delta,
@@ -158,7 +162,28 @@ class _TrainingLoss:
         return np.full(len(vecs), self.loss), {}
 
 
-def _step_method(objective, opt, draw, first, key, theta, opt_state, scorer) -> Method:
+class _Box:
+    """The box coordinates of :func:`impedax.tuning.methods.gradient` (``projected=True``) on ``theta`` pytrees."""
+
+    def __init__(self, space):
+        from impedax.tuning import methods
+
+        self.sp, self.m, self.mask = space, methods, jnp.asarray(space.box_mask())
+
+    def to_z(self, theta):
+        return self.sp.unravel(self.m._to_box(self.sp.ravel(theta), self.mask))
+
+    def step(self, step, grad, opt_state, theta):
+        """One optimizer step in z (the chain rule's gradient), projected; returns (theta, opt_state)."""
+        sp, m = self.sp, self.m
+        z = m._to_box(sp.ravel(theta), self.mask)
+        g = m._grad_in_box(sp.ravel(grad), z, self.mask)
+        new_z, opt_state = step(sp.unravel(g), opt_state, sp.unravel(z))
+        z = m._project(sp.ravel(new_z), self.mask)
+        return sp.unravel(m._from_box(z, self.mask)), opt_state
+
+
+def _step_method(objective, opt, draw, first, key, theta, opt_state, scorer, box=None) -> Method:
     """One optax step on the ``theta`` pytree per iteration, on ``first`` and then ``draw(i, key)`` batches
     (tune's own key stream; the driver's keys are not used)."""
     step = jax.jit(lambda g, s, p: _update(opt, g, s, p))
@@ -179,7 +204,7 @@ def _step_method(objective, opt, draw, first, key, theta, opt_state, scorer) -> 
         (loss, terms), grad = objective.value_and_grad(th, st)
         scorer.loss = loss = float(loss)
         gnorm = float(optax.tree.norm(grad))
-        new_th, new_opt = step(grad, state["opt"], th)
+        new_th, new_opt = box.step(step, grad, state["opt"], th) if box else step(grad, state["opt"], th)
         if not math.isfinite(gnorm):
             new_th, new_opt = th, state["opt"]
         return (dict(theta=new_th, opt=new_opt, scored=th, key=k, i=i + 1),
