@@ -175,12 +175,15 @@ class _Box:
 
     def step(self, step, grad, opt_state, theta):
         """One optimizer step in z (the chain rule's gradient), projected; returns (theta, opt_state)."""
-        sp, m = self.sp, self.m
-        z = m._to_box(sp.ravel(theta), self.mask)
-        g = m._grad_in_box(sp.ravel(grad), z, self.mask)
-        new_z, opt_state = step(sp.unravel(g), opt_state, sp.unravel(z))
-        z = m._project(sp.ravel(new_z), self.mask)
-        return sp.unravel(m._from_box(z, self.mask)), opt_state
+        sp = self.sp
+
+        def flat_step(g, s, z):  # the pytree step on flat vectors
+            new, s = step(sp.unravel(g), s, sp.unravel(z))
+            return sp.ravel(new), s
+
+        x, _, opt_state = self.m._projected_step(flat_step, sp.ravel(grad), opt_state,
+                                                 self.m._to_box(sp.ravel(theta), self.mask), self.mask)
+        return sp.unravel(x), opt_state
 
 
 def _step_method(objective, opt, draw, first, key, theta, opt_state, scorer, box=None) -> Method:

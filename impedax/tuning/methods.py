@@ -26,7 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from impedax.tuning.params import EDGE
+from impedax.tuning.params import EDGE, _logit
 
 
 @dataclasses.dataclass(frozen=True)
@@ -81,20 +81,22 @@ def gradient(optimizer: Optional[optax.GradientTransformation] = None, clip_norm
 
     def init(problem, x0, key):
         x = jnp.asarray(x0, jnp.result_type(float))
+        if not projected:
+            return dict(x=x, opt=opt.init(x))
         z = _to_box(x, mask_of(problem))
-        return dict(x=_from_box(z, mask_of(problem)) if projected else x, z=z, opt=opt.init(z))
+        return dict(x=_from_box(z, mask_of(problem)), z=z, opt=opt.init(z))
 
     def update(problem, state, key):
         sp, obj = problem.space, problem.objective
         st = problem.draw(key, batch_size)
         (loss, terms), grad = obj.value_and_grad(sp.unravel(state["x"]), st)
         g = sp.ravel(grad)
-        m = mask_of(problem)
-        z, o = step(_grad_in_box(g, state["z"], m) if projected else g, state["opt"], state["z"])
-        z = _project(z, m) if projected else z
-        x = _from_box(z, m) if projected else z
+        if projected:
+            new = dict(zip(("x", "z", "opt"), _projected_step(step, g, state["opt"], state["z"], mask_of(problem))))
+        else:
+            new = dict(zip(("x", "opt"), step(g, state["opt"], state["x"])))
         gnorm = float(jnp.linalg.norm(g))
-        return dict(x=x, z=z, opt=o), dict(loss=float(loss), env_steps=problem.gradient_env_steps(st.time.shape[0]),
+        return new, dict(loss=float(loss), env_steps=problem.gradient_env_steps(st.time.shape[0]),
                                            grad_norm=gnorm, terms={k: float(v) for k, v in terms.items()})
 
     return Method(name, init, update, lambda p: p.gradient_env_steps(batch_size or p.batch_size),
@@ -108,8 +110,7 @@ def _to_box(theta, mask):
 
 @jax.jit
 def _from_box(z, mask):
-    u = jnp.clip((z + 2.0) / 4.0, EDGE, 1.0 - EDGE)
-    return jnp.where(mask, jnp.log(u) - jnp.log1p(-u), z)
+    return jnp.where(mask, _logit(jnp.clip((z + 2.0) / 4.0, EDGE, 1.0 - EDGE)), z)
 
 
 @jax.jit
@@ -125,14 +126,22 @@ def _project(z, mask):
     return jnp.where(mask, jnp.clip(z, -2.0, 2.0), z)
 
 
+def _projected_step(step, g_theta, opt_state, z, mask, *args):
+    """``step`` (an optimizer step ``(g, opt_state, x, *args) -> (x, opt_state)``) in the box coordinates z with
+    the chain rule's gradient, then the projection: ``(theta, z, opt_state)``."""
+    z, opt_state = step(_grad_in_box(g_theta, z, mask), opt_state, z, *args)
+    z = _project(z, mask)
+    return _from_box(z, mask), z, opt_state
+
+
 def _mask_cache(projected):
-    """``problem -> (size,)`` bool mask of the elements descended in box coordinates (none unless projected)."""
+    """``problem -> (size,)`` bool mask of the elements descended in box coordinates (``projected`` only)."""
     masks = {}
 
     def mask_of(problem):
         key = id(problem.space)
         if key not in masks:
-            masks[key] = jnp.asarray(problem.space.box_mask() if projected else np.zeros(problem.space.size, bool))
+            masks[key] = jnp.asarray(problem.space.box_mask())
         return masks[key]
 
     return mask_of
@@ -174,20 +183,22 @@ def many(k: int, optimizer: Optional[optax.GradientTransformation] = None, lr_sc
         x0 = jnp.asarray(x0, jnp.result_type(float))
         noise = jax.random.normal(key, (k,) + x0.shape, x0.dtype).at[0].set(0.0)
         xs = x0[None] + init_spread * noise
+        if not projected:
+            return dict(x=xs, opt=jax.vmap(opt.init)(xs))
         zs = _to_box(xs, mask_of(problem))
-        return dict(x=_from_box(zs, mask_of(problem)) if projected else xs, z=zs, opt=jax.vmap(opt.init)(zs))
+        return dict(x=_from_box(zs, mask_of(problem)), z=zs, opt=jax.vmap(opt.init)(zs))
 
     def update(problem, state, key):
         st = problem.draw_many(key, k, batch_size)
         (losses, terms), grads = problem.objective.many_value_and_grad(state["x"], st)
-        m = mask_of(problem)
-        g = _grad_in_box(grads, state["z"], m) if projected else grads
-        z, o = step(g, state["opt"], state["z"], scales.astype(state["z"].dtype))
-        z = _project(z, m) if projected else z
-        x = _from_box(z, m) if projected else z
+        sc = scales.astype(state["x"].dtype)
+        if projected:
+            new = dict(zip(("x", "z", "opt"), _projected_step(step, grads, state["opt"], state["z"], mask_of(problem), sc)))
+        else:
+            new = dict(zip(("x", "opt"), step(grads, state["opt"], state["x"], sc)))
         losses = np.asarray(losses, float)
         best = float(np.nanmin(losses)) if np.any(np.isfinite(losses)) else float("nan")
-        return dict(x=x, z=z, opt=o), dict(loss=best, losses=losses.tolist(),
+        return new, dict(loss=best, losses=losses.tolist(),
                                       env_steps=k * problem.gradient_env_steps(st.time.shape[1]),
                                       grad_norm=np.linalg.norm(np.asarray(grads), axis=-1).tolist())
 

@@ -331,19 +331,19 @@ class _PerElement(Transform):
         x = jnp.asarray(x, float)
         return jnp.stack([t.inverse(x[..., i]) for i, t in enumerate(self.parts)], -1)
 
-    def element_bounds(self, n: int):
+    def _tile(self, n: int, values):
+        """One value per part, tiled over a leaf of ``n`` elements."""
         m = len(self.parts)
         if n % m:
             raise ValueError(f"per_element: {m} transforms for a leaf of {n} elements")
+        return np.tile(np.asarray(values), n // m)
+
+    def element_bounds(self, n: int):
         b = [t.bounds() for t in self.parts]
-        return (np.tile(np.asarray([x[0] for x in b], float), n // m),
-                np.tile(np.asarray([x[1] for x in b], float), n // m))
+        return self._tile(n, [float(x[0]) for x in b]), self._tile(n, [float(x[1]) for x in b])
 
     def element_sigmoid_box(self, n: int):
-        m = len(self.parts)
-        if n % m:
-            raise ValueError(f"per_element: {m} transforms for a leaf of {n} elements")
-        return np.tile(np.asarray([bool(t.sigmoid_box) for t in self.parts]), n // m)
+        return self._tile(n, [bool(t.sigmoid_box) for t in self.parts])
 
 
 def per_element(parts) -> Transform:
