@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _tune_tasks import build_env, controller  # noqa: E402
+from _tune_tasks import controller  # noqa: E402
 
 
 def parse(argv=None):
@@ -45,11 +45,14 @@ def snapped(space, theta_vec, snap):
     """(flat vector with near-bound sigmoid elements moved onto the bound, indices moved)."""
     import jax
 
+    from impedax.tuning.params import EDGE, _logit
+
     u = np.asarray(jax.nn.sigmoid(np.asarray(theta_vec, float)))
     mask = space.box_mask()
     lo, hi = (u < snap) & mask, (u > 1 - snap) & mask
     v = np.array(theta_vec, float)
-    v[lo], v[hi] = -13.8, 13.8  # logit(1e-6): the Space's EDGE, the bound to 1e-6 of its range
+    edge = float(_logit(EDGE))  # the Space's closest approach to a bound (1e-6 of the range)
+    v[lo], v[hi] = edge, -edge
     return v, np.flatnonzero(lo | hi).tolist()
 
 
@@ -68,16 +71,14 @@ def main(argv=None):
     e = tasks.get(task)
     robot = e.load_robot()
     env = e.make_env(robot, backend="mujoco", controller=controller(robot, False))
-    loss, space = e.loss(), build_env(task, False)[1]
+    loss, space = e.loss(), e.gains_space()  # tune_gains' base space (build_env's) without building an MJX env
     states = [env.reset(jax.random.PRNGKey(10_000 + i), a.n_envs) for i in range(a.chunks)]
-    tau_max = jnp.asarray(np.stack([np.asarray(arm.tau_max, float) for arm in env.arms]))
 
     def score(gains):
         out = []
         for st in states:
             _, traj, _ = rollout(env, st, params=gains, n_steps=a.horizon, record=loss.records, metrics=False)
-            ctx = LossContext(dt=env.control_dt, tau_max=tau_max, delta_tau_max=env.config.delta_tau_max,
-                              tau0=st.controller.tau)
+            ctx = LossContext.of(env, st)
             out.append(np.atleast_1d(np.asarray(loss(traj, ctx)[0])))
         return float(np.mean(np.concatenate(out)))
 

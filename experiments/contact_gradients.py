@@ -80,8 +80,6 @@ def _prefix_losses(env, space, loss, policy, T, horizons, truncate, checkpoint):
     from impedax.sim import rollout
     from impedax.tuning.losses import LossContext
 
-    tau_max = np.stack([np.asarray(a_.tau_max, float) for a_ in env.arms])
-
     def traj_of(vec, state):
         params = space.constrain(space.unravel(vec))
         _, traj, _ = rollout(env, state, policy, params, T, record=loss.records, metrics=False,
@@ -89,8 +87,7 @@ def _prefix_losses(env, space, loss, policy, T, horizons, truncate, checkpoint):
         return traj
 
     def losses_of(traj, state):
-        ctx = LossContext(dt=env.control_dt, tau_max=jnp.asarray(tau_max, state.time.dtype),
-                          delta_tau_max=env.config.delta_tau_max, tau0=state.controller.tau)
+        ctx = LossContext.of(env, state)
         return jnp.stack([loss({k: v[:h] for k, v in traj.items()}, ctx)[0] for h in horizons])
 
     def value(vec, state):

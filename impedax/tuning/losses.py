@@ -32,6 +32,7 @@ from typing import Any, Callable, Dict, Mapping, Optional
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 Array = Any
 
@@ -59,6 +60,12 @@ class LossContext:
     settle_band: float = 0.005
     settle_width: float = 0.001
     force_tau: float = 0.02
+
+    @classmethod
+    def of(cls, env, state, **scales) -> "LossContext":
+        """The context of ``env``'s arms (torque and rate limits, control period) for the batch ``state``."""
+        return cls(dt=env.control_dt, tau_max=jnp.asarray(np.asarray(env._tau_max, float), state.time.dtype),
+                   delta_tau_max=env.config.delta_tau_max, tau0=state.controller.tau, **scales)
 
 
 def _safe_norm(x, axis=-1, eps=1e-12):

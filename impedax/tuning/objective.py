@@ -134,7 +134,6 @@ class Objective:
         self.context = dict(context)
         self.compile_s = {}
         self._compiled = {}
-        self._tau_max = np.stack([np.asarray(a.tau_max, float) for a in env.arms])
 
     # ------------------------------------------------------------------------------------ pure functions
 
@@ -158,8 +157,7 @@ class Objective:
         else:
             _, traj, _ = rollout(self.env, state, self.policy, params, self.n_steps, record=self.loss.records,
                                  metrics=False, truncate=self.truncate, checkpoint=self.checkpoint, jit=False)
-        ctx = LossContext(dt=self.env.control_dt, tau_max=jnp.asarray(self._tau_max, state.time.dtype),
-                          delta_tau_max=self.env.config.delta_tau_max, tau0=state.controller.tau, **self.context)
+        ctx = LossContext.of(self.env, state, **self.context)
         total, terms = self.loss(traj, ctx)
         return total, {k: jnp.mean(v) for k, v in terms.items()}
 
