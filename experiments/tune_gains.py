@@ -20,6 +20,7 @@ Methods (``--methods``):
 - ``adam_soft`` (wipe only; needs ``--soft-contact`` and/or ``--smooth-force``): ``adam`` differentiating the
   softened pad model and/or the low-passed force loss, scored like every method on the nominal model and
   loss; with both ``adam`` and ``adam_soft`` in one run the effect of the softening is measured side by side;
+- ``adam_proj_soft``: ``adam_soft`` as projected descent (both of the above: the wipe's gains start on a bound);
 - ``many``: ``--learners`` K Adam learners in one compiled iteration (vmap), learning rates ``--lr`` x
   geometric factors 1/4..4, each on its own fresh envs; the answer is the best of K on validation;
 - ``cmaes`` (full covariance, skipped above 100 parameters), ``sep_cmaes`` (diagonal, any dimension),
@@ -59,9 +60,10 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _tune_tasks import PARAMS, TASKS, build_env, parameterise  # noqa: E402
 
-METHODS = ("default", "adam", "adam_proj", "adam_soft", "many", "cmaes", "sep_cmaes", "random", "bo")
+METHODS = ("default", "adam", "adam_proj", "adam_soft", "adam_proj_soft", "many", "cmaes", "sep_cmaes", "random", "bo")
 BLACKBOX = ("cmaes", "sep_cmaes", "random", "bo")
-GRADIENT = ("adam", "adam_proj", "adam_soft", "many")
+GRADIENT = ("adam", "adam_proj", "adam_soft", "adam_proj_soft", "many")
+SOFT = ("adam_soft", "adam_proj_soft")  # differentiate the softened model / loss
 
 
 def parse(argv=None):
@@ -70,7 +72,7 @@ def parse(argv=None):
     p.add_argument("--tasks", default="panda_track,iiwa_track,panda_wipe")
     p.add_argument("--params", default="gains", choices=PARAMS, help="parameterisation")
     p.add_argument("--knots", type=int, default=16, help="knots of the schedule parameterisation")
-    p.add_argument("--methods", default=",".join(m for m in METHODS if m not in ("adam_soft", "adam_proj")),
+    p.add_argument("--methods", default=",".join(m for m in METHODS if m not in SOFT + ("adam_proj",)),
                    help="comma-separated; a gradient method may name its own learning rate: adam:0.5")
     p.add_argument("--n-envs", type=int, default=256, help="envs per black-box evaluation (and per validation)")
     p.add_argument("--grad-envs", type=int, default=32, help="fresh envs per gradient step")
@@ -135,8 +137,8 @@ def parse(argv=None):
     bad = [t for t in a.tasks if t not in TASKS] + [m for m in a.methods if not _valid(m)]
     if bad:
         p.error(f"unknown tasks/methods {bad}; tasks {TASKS}, methods {METHODS}")
-    if any(method_of(m) == "adam_soft" for m in a.methods) and not (a.soft_contact or a.smooth_force):
-        p.error("adam_soft needs --soft-contact and/or --smooth-force")
+    if any(method_of(m) in SOFT for m in a.methods) and not (a.soft_contact or a.smooth_force):
+        p.error("adam_soft / adam_proj_soft need --soft-contact and/or --smooth-force")
     if a.grad_iters is not None and a.grad_iters < 1:
         p.error("--grad-iters must be >= 1")
     return a
@@ -164,8 +166,8 @@ def make_method(label, a, n_iters, d):
 
     name, _, lr = label.partition(":")
     sched = optax.cosine_decay_schedule(float(lr) if lr else a.lr, max(1, n_iters), alpha=0.1)
-    if name in ("adam", "adam_proj", "adam_soft"):
-        return tuning.methods.gradient(optax.adam(sched), name=label, projected=name == "adam_proj")
+    if name in ("adam", "adam_proj", "adam_soft", "adam_proj_soft"):
+        return tuning.methods.gradient(optax.adam(sched), name=label, projected=name in ("adam_proj", "adam_proj_soft"))
     if name == "many":
         k = a.learners
         scales = np.geomspace(0.25, 4.0, k) if k > 1 else np.ones(1)
@@ -265,7 +267,7 @@ def run_task(name, a, out: Path):
             continue
         grad = method_of(m) in GRADIENT
         bs = a.grad_envs if grad else a.n_envs
-        nominal = method_of(m) != "adam_soft" and any(method_of(x) == "adam_soft" for x in a.methods)
+        nominal = method_of(m) not in SOFT and any(method_of(x) in SOFT for x in a.methods)
         gobj = obj if nominal else grad_obj
         prob = tuning.Problem(gobj if grad else obj, batch_size=bs, key=jax.random.PRNGKey(a.seed + 1))
         budget = G * (a.learners if method_of(m) == "many" else 1) if grad else BB

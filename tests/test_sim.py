@@ -241,6 +241,41 @@ def test_wiping_contact_force_matches_command(feedback):
     assert float(m["force_error_rel"][0]) < tol
 
 
+def test_tool_only_contacts_are_the_same_wipe_as_all_contacts():
+    """``contacts="tool"`` (the panda_wipe set-up's: only the pad collides, 2 collision pairs for MJX instead of
+    66) gives exactly the trajectory of all contacts over most of the set-up's wipe (randomized envs, C engine:
+    no other contact occurs), and a geom left out collides with nothing (keep only a link: the pad sinks)."""
+    import mujoco
+
+    from impedax.sim import tasks
+
+    e = tasks.get("panda_wipe")
+    robot = e.load_robot()
+    kw = e.env_kwargs(robot)  # settles the start pose on the table (C engine, 2.5 s): once
+    assert kw["contacts"] == "tool"
+    runs = {}
+    for contacts in (True, "tool", ("link7_c0",)):
+        env = Env(robot, task=e.make_task(), backend="mujoco", **dict(kw, contacts=contacts))
+        n = 1000 if contacts != ("link7_c0",) else 100  # 0.9 s of sliding at 0.1 m/s
+        _, tr, _ = rollout(env, env.reset(KEY, 2), params=env.task.default_gains(), n_steps=n,
+                           record=("q", "contact_force", "tau"), metrics=False)
+        runs[contacts] = (env, tr)
+    (env_all, all_), (env_tool, tool), (_, link) = runs.values()
+    assert env_all.contact_geoms is None and env_tool.contact_geoms == ("tool_tip",)
+    m, pad = env_tool.model, mujoco.mj_name2id(env_tool.model, mujoco.mjtObj.mjOBJ_GEOM, "tool_tip")
+    others = [g for g in range(m.ngeom) if m.geom_bodyid[g] != 0 and g != pad]  # the arm's own geoms
+    assert not m.geom_contype[others].any() and not m.geom_conaffinity[others].any()
+    assert m.geom_conaffinity[pad] == robot.model.geom_conaffinity[pad] != 0
+    assert np.all(all_["contact_force"][100:].mean(0) > 8.0)  # pressing on the table while it wipes
+    for k in ("q", "contact_force", "tau"):
+        np.testing.assert_array_equal(tool[k], all_[k])
+    assert np.all(link["contact_force"][-50:] == 0.0)  # the pad no longer touches the table
+    with pytest.raises(ValueError, match="unknown geom"):
+        Env(robot, task=Wipe(), contacts=("no_such_geom",))
+    with pytest.raises(ValueError, match="needs a robot with a tool"):
+        Env(load("panda"), task=Wipe(), contacts="tool")
+
+
 def test_contact_force_readout_matches_constraint_forces():
     """``contact_force`` = the normal force from mj_contactForce (pyramidal and elliptic cones), checked
     against the constraint rows (efc_force: sum of the pyramid edges / the elliptic normal row) and the
@@ -367,7 +402,7 @@ def test_mjx_matches_c_backend_in_contact():
 
     robot = wiping_robot()
     task = Wipe(normal_force=10.0, speed=0.1, length=0.15, move_start=2.5, score_start=2.5)
-    kw = dict(task=task, solver_iterations=100, ls_iterations=50)
+    kw = dict(task=task, solver_iterations=100, ls_iterations=50, contacts="tool")  # the pad's contacts only
     c, x = Env(robot, backend="mujoco", **kw), Env(robot, backend="mjx", **kw)
     g = Gains.wiping()
     settled, _, _ = rollout(c, c.reset(KEY, 1), params=g, n_steps=2500, record=(), metrics=False)

@@ -483,8 +483,8 @@ ALL_TERMS = dict(force=1.0, tracking=0.3, orientation=0.3, effort=1.0, torque_ra
 @pytest.fixture(scope="module")
 def table():
     """One compiled differentiable objective for the free-space and the contact checks: the wiping Panda on
-    the table (randomized payload, joint damping and friction), 1 env x 20 steps, truncation and checkpointing
-    on (as the experiment runs), physical parameters with z stiffness exactly 0. Two B = 1 states of the same
+    the table (randomized payload, joint damping and friction; only the pad collides, as in the panda_wipe
+    set-up), 1 env x 20 steps, truncation and checkpointing on, physical parameters with z stiffness exactly 0. Two B = 1 states of the same
     shapes: ``contact`` starts pressed on the table (settled 2.5 s on the C engine with the sim's default,
     filtered controller), ``free`` starts from the robot's home pose, above the table (no contact in 20 ms)."""
     from impedax.sim import Randomization
@@ -497,7 +497,7 @@ def table():
                           record=("q", "position", "orientation", "contact_force"), metrics=False)
     assert abs(float(traj["contact_force"][-1, 0, 0]) - 10.0) < 1.0  # settled, pressing 10 N
     task = Wipe(speed=0.1, move_start=0.0, score_start=0.0, surface_z=pre.task.surface_z, start_xy=pre.task.start_xy)
-    env = tuning.make_env(robot, task=task, controller=ix.ControllerConfig(n_joints=7, **FAST),
+    env = tuning.make_env(robot, task=task, controller=ix.ControllerConfig(n_joints=7, **FAST), contacts="tool",
                           randomization=Randomization(payload_mass=(0.0, 0.3), joint_damping_scale=(0.7, 1.3),
                                                       friction_scale=(0.7, 1.3)))
     free = env.reset(jax.random.PRNGKey(2), 1)  # from the home pose, above the table

@@ -21,7 +21,7 @@ from __future__ import annotations
 import copy
 import functools
 import threading
-from typing import Any, Callable, Optional
+from typing import Any, Callable, Optional, Sequence, Union
 
 import jax
 import jax.extend
@@ -77,6 +77,30 @@ class _Replay:
         return jax.tree_util.tree_unflatten(out_tree, run(*flat))
 
 
+def _only_colliding(m: mujoco.MjModel, robot, contacts) -> tuple:
+    """Keep the collisions of the geoms named by ``contacts`` (``"tool"`` or names) in ``m`` (modified): every
+    other geom not on the world body gets ``contype = conaffinity = 0``. Returns the kept names."""
+    if isinstance(contacts, str):
+        if contacts != "tool":
+            raise ValueError(f"contacts must be a bool, 'tool' or a sequence of geom names, got {contacts!r}")
+        if "tool_geom" not in robot.scene_info:
+            raise ValueError("contacts='tool' needs a robot with a tool (scene_info['tool_geom'], e.g. "
+                             "impedax.sim.wiping_robot)")
+        names = (robot.scene_info["tool_geom"],)
+    else:
+        names = tuple(contacts)
+        if not names or not all(isinstance(n, str) for n in names):
+            raise ValueError(f"contacts: a non-empty sequence of geom names, got {contacts!r}")
+    keep = {mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, n) for n in names}
+    if -1 in keep:
+        have = [mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g) for g in range(m.ngeom)]
+        raise ValueError(f"contacts: unknown geom in {list(names)}; the model's geoms: {have}")
+    for g in range(m.ngeom):
+        if g not in keep and m.geom_bodyid[g] != 0:
+            m.geom_contype[g] = m.geom_conaffinity[g] = 0
+    return names
+
+
 class Env:
     """A batched closed loop of one robot model (one or more arms), the impedax controller and a task.
 
@@ -89,7 +113,12 @@ class Env:
       backend: "mujoco" (C engine, CPU), "mjx", or "auto" (MJX where a GPU is present, else the C engine).
       physics_substeps: physics steps per control period; default ``round(1 / (f * timestep))``.
       gravity_compensation: add gravity + Coriolis torques (``qfrc_bias``), as the arms' firmware does.
-      contacts: keep collisions; default: the task's ``contacts`` (True for :class:`Wipe`).
+      contacts: keep collisions; default: the task's ``contacts`` (True for :class:`Wipe`). ``"tool"`` or a
+        sequence of geom names: only the collisions of those geoms (``"tool"``: the robot's
+        ``scene_info["tool_geom"]``, e.g. :func:`impedax.sim.wiping_robot`'s pad) with the static (world) geoms
+        and each other; every other geom keeps its shape and mass but collides with nothing. The same physics
+        wherever no other contact would occur (the wiping task: tests/test_sim.py), with far fewer collision
+        pairs for MJX, which evaluates every candidate pair at every step (the wiping Panda: 2 instead of 66).
       randomization: :class:`Randomization` applied at :meth:`reset`.
       solver_iterations, ls_iterations: constraint solver iterations; default 4 / 8 on MJX (small keeps it
         fast and reverse-mode friendly), the model's own (100 / 50, early exit at tolerance) on the C engine,
@@ -102,12 +131,13 @@ class Env:
       backend: the backend's name ("mjx" or "mujoco"); engine: the backend object
         (:class:`impedax.sim.backend.Backend`); model: the simulated ``MjModel``; config: the controller's
         :class:`ControllerConfig`; task: the bound task; home: the arms' :class:`HomePose` (replaceable:
-        :meth:`reset` starts from it); control_dt: control period [s].
+        :meth:`reset` starts from it); control_dt: control period [s]; contacts: whether collisions are on;
+        contact_geoms: the names of the only colliding geoms (``contacts="tool"`` or names), else ``None``.
     """
 
     def __init__(self, robot, controller: Optional[ix.ControllerConfig] = None, task: Task = None,
                  backend: str = "mujoco", physics_substeps: Optional[int] = None, gravity_compensation: bool = True,
-                 contacts: Optional[bool] = None, randomization: Randomization = Randomization(),
+                 contacts: Union[None, bool, str, Sequence[str]] = None, randomization: Randomization = Randomization(),
                  solver_iterations: Optional[int] = None, ls_iterations: Optional[int] = None, impl: str = "jax",
                  home: Optional[HomePose] = None):
         task = Hold() if task is None else task
@@ -129,7 +159,12 @@ class Env:
         self.randomization = randomization
 
         m = copy.deepcopy(robot.model)
-        contacts = bool(task.contacts if contacts is None else contacts)
+        contacts = task.contacts if contacts is None else contacts
+        self.contact_geoms = None  # names of the only colliding geoms, or None: all (where contacts are on)
+        if isinstance(contacts, str) or not isinstance(contacts, (bool, np.bool_, int)):
+            self.contact_geoms = _only_colliding(m, robot, contacts)
+            contacts = True
+        contacts = bool(contacts)
         if not contacts:
             m.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_CONTACT)
         if backend == "mjx":  # fixed, small iteration counts: fast and reverse-mode friendly

@@ -49,6 +49,7 @@ class Entry:
       space: optional factory ``() -> impedax.tuning.Space`` of the tunable gains (default
         ``tuning.gains_space(initial=default_gains())``).
       home: optional ``(robot) -> HomePose``: the start pose (e.g. settled in contact), passed to the env.
+      contacts: optional ``Env(contacts=...)`` of the set-up (``"tool"``: only the tool collides).
       description: one line for listings and result files.
     """
 
@@ -58,6 +59,7 @@ class Entry:
     randomization: Any = None
     space: Optional[Callable[[], Any]] = None
     home: Optional[Callable[[Any], HomePose]] = None
+    contacts: Any = None
     description: str = ""
 
     def make_task(self, **options) -> Task:
@@ -101,10 +103,13 @@ class Entry:
         return tuning.gains_space(initial=self.default_gains())
 
     def env_kwargs(self, robot) -> dict:
-        """The :class:`impedax.sim.Env` keyword arguments of the set-up (``randomization``, ``home``)."""
+        """The :class:`impedax.sim.Env` keyword arguments of the set-up (``randomization``, ``home``,
+        ``contacts``)."""
         kw: Dict[str, Any] = dict(randomization=self.randomization or Randomization())
         if self.home is not None:
             kw["home"] = self.home(robot)
+        if self.contacts is not None:
+            kw["contacts"] = self.contacts
         return kw
 
     def make_env(self, robot=None, **kwargs):
@@ -194,7 +199,9 @@ _TRACK_DESC = ("free-space tracking: random target step (+-8 cm, <=0.2 rad) + ci
                "payload 0-1.5 kg, joint damping/friction x0.7-1.3, q0 +-0.1 rad")
 register("panda_track", TrackTargets, robot="panda", randomization=Randomization.robust(), description=_TRACK_DESC)
 register("iiwa_track", TrackTargets, robot="iiwa14", randomization=Randomization.robust(), description=_TRACK_DESC)
-register("panda_wipe", _wipe_setup_task, robot=_wiping_robot, space=_wipe_space, home=_settled_on_table,
+# only the pad collides (with the table and floor): the same physics as all contacts in this task (no other
+# contact occurs: tests/test_sim.py), 2 collision pairs instead of 66 for MJX
+register("panda_wipe", _wipe_setup_task, robot=_wiping_robot, space=_wipe_space, home=_settled_on_table, contacts="tool",
          randomization=Randomization(payload_mass=(0.0, 1.0), joint_damping_scale=(0.7, 1.3), friction_scale=(0.7, 1.3)),
          description="wiping on the table: -10 N normal force, 0.1 m/s along y, start in contact; payload 0-1 kg, "
                      "joint damping/friction x0.7-1.3")
