@@ -26,7 +26,11 @@ of each gradient with the baseline's; REMAT is ``rollout(checkpoint=...)``: ``of
 (:mod:`impedax.sim.remat`); SOLVER_GRAD is ``MJXBackend.solver_grad``: ``full`` or ``straight_through`` (the
 constraint solver's value, the unconstrained ``qacc_smooth``'s derivative); PHYSICS is ``default``,
 ``no-limits`` (``mjDSBL_LIMIT``: the same physics while no joint limit is reached) or ``no-constraints``
-(``mjDSBL_CONSTRAINT``: no solver at all, but also no joint frictionloss). Each row also gives the loss and
+(``mjDSBL_CONSTRAINT``: no solver at all, but also no joint frictionloss); with ``--task wipe`` (the
+``panda_wipe`` tuning set-up: the Panda with its pad pressed on the table, 12 gains, the wiping loss) the
+default is the set-up's own ``contacts="tool"`` (only the pad collides: 2 MJX collision pairs) and
+``all-contacts`` every collision of the scene (66 pairs: arm links with the table, floor and each other), the
+same physics in this task. Each row also gives the loss and
 the largest relative gradient difference to the baseline (``loss_rel_diff``, ``grad_rel_diff``: "same
 results"), and the kernel counts of the compiled forward and value_and_grad programs (``experiments/
 bench_kernels.py``'s counter: the reverse pass's op counts), also by where they come from
@@ -91,15 +95,23 @@ def _variants(a):
     return [(ck, "full", "default", "full") for ck in cks]
 
 
-def _objective(env, T, ck, gradient):
-    """The tuning objective of one variant: the 14 gains, the tracking loss, T steps."""
+def _objective(env, T, ck, gradient, task="reach"):
+    """The tuning objective of one variant, T steps: the 14 gains and the tracking loss (``reach``) or the
+    ``panda_wipe`` set-up's gains space and wiping loss (``wipe``)."""
     import impedax.sim as sim
     from impedax import tuning
 
     kind, _, w = gradient.partition(":")
     truncate = int(w) if kind in ("truncate", "windows") else None
-    return tuning.Objective(env, tuning.gains_space(sim.Gains.default()), tuning.tracking_loss(), T,
-                            truncate=truncate, checkpoint=ck, parallel=kind == "windows")
+    if task == "wipe":
+        e = sim.tasks.get("panda_wipe")
+        space, loss = e.gains_space(), e.loss()
+    else:
+        space, loss = tuning.gains_space(sim.Gains.default()), tuning.tracking_loss()
+    return tuning.Objective(env, space, loss, T, truncate=truncate, checkpoint=ck, parallel=kind == "windows")
+
+
+_WIPE = {}  # the panda_wipe robot and its Env arguments (the start pose is settled on the C engine: once)
 
 
 def _env(a, solver_grad: str, physics: str):
@@ -108,12 +120,23 @@ def _env(a, solver_grad: str, physics: str):
     import impedax.robots as robots
     import impedax.sim as sim
 
-    env = sim.Env(robots.load(a.robot), task=sim.Reach(), backend="mjx", contacts=False,
-                  solver_iterations=a.iterations, ls_iterations=a.ls_iterations)
     flags = {"default": 0, "no-limits": mujoco.mjtDisableBit.mjDSBL_LIMIT,
              "no-constraints": mujoco.mjtDisableBit.mjDSBL_CONSTRAINT}
+    if a.task == "wipe":
+        flags["all-contacts"] = 0
     if physics not in flags:
         raise SystemExit(f"unknown physics variant {physics!r}; choose from {sorted(flags)}")
+    kw = dict(backend="mjx", solver_iterations=a.iterations, ls_iterations=a.ls_iterations)
+    if a.task == "wipe":
+        if not _WIPE:
+            e = sim.tasks.get("panda_wipe")
+            robot = e.load_robot()
+            _WIPE.update(entry=e, robot=robot, kw=e.env_kwargs(robot))
+        e = _WIPE["entry"]
+        env_kw = dict(_WIPE["kw"], **({"contacts": True} if physics == "all-contacts" else {}))
+        env = sim.Env(_WIPE["robot"], task=e.make_task(), **env_kw, **kw)
+    else:
+        env = sim.Env(robots.load(a.robot), task=sim.Reach(), contacts=False, **kw)
     env.model.opt.disableflags |= int(flags[physics])  # before the MJX model is put (first use)
     env.engine.solver_grad = solver_grad
     return env
@@ -122,6 +145,9 @@ def _env(a, solver_grad: str, physics: str):
 def main():
     p = bc.parser(__doc__.split("\n")[0], "results/gradients")
     p.add_argument("--robot", default="panda", choices=("panda", "iiwa14"))
+    p.add_argument("--task", default="reach", choices=("reach", "wipe"),
+                   help="reach: free-space Reach, 14 gains, tracking loss (default); wipe: the panda_wipe set-up "
+                        "(in contact; physics variant all-contacts: every collision of the scene)")
     p.add_argument("--horizons", default=None, help="control steps per rollout (default 50,200,1000)")
     p.add_argument("--batches", default=None, help="envs (default 256,1024 on a GPU, 4 on a CPU)")
     p.add_argument("--repeat", type=int, default=None)
@@ -156,7 +182,7 @@ def main():
                 env = envs[key]
                 state = env.reset(jax.random.PRNGKey(0), B)
                 ck = False if remat == "off" else remat
-                obj = _objective(env, T, ck, gradient)
+                obj = _objective(env, T, ck, gradient, a.task)
                 theta0 = obj.space.init()
                 row = dict(batch=B, horizon=T, checkpoint=remat, solver_grad=solver_grad, physics=physics,
                            gradient=gradient, grad_env_steps=obj.gradient_env_steps(B))
@@ -211,13 +237,14 @@ def main():
                 for k in [k for k, v in row.items() if isinstance(v, dict)]:
                     print(f"  {k}: {row[k]}", flush=True)
                 bc.write_json(a.out, "gradients_partial", dict(machine=info, rows=rows, partial=True), quiet=True)
-    title = (f"one tuning iteration vs forward rollout, {a.robot} Reach, solver {a.iterations}/{a.ls_iterations} "
+    what = "panda_wipe" if a.task == "wipe" else f"{a.robot} Reach"
+    title = (f"one tuning iteration vs forward rollout, {what}, solver {a.iterations}/{a.ls_iterations} "
              f"iterations, {info['device_kind']} ({info['backend']})")
     print(bc.table(rows, ["batch", "horizon", "checkpoint", "solver_grad", "physics", "gradient", "forward_s", "grad_s",
                           "grad_over_forward", "goal<4x", "forward_temp_MB", "grad_temp_MB", "grad_device_peak_MB",
                           "forward_compile_s", "grad_compile_s", "forward_kernels", "grad_kernels", "loss_rel_diff",
                           "grad_rel_diff", "grad_cos_baseline", "grad_finite"], title))
-    bc.write_json(a.out, "gradients", dict(machine=info, robot=a.robot, goal_ratio=GOAL_RATIO, rows=rows,
+    bc.write_json(a.out, "gradients", dict(machine=info, robot=a.robot, task=a.task, goal_ratio=GOAL_RATIO, rows=rows,
                                            iterations=a.iterations, ls_iterations=a.ls_iterations))
 
 

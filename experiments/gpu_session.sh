@@ -72,12 +72,16 @@ want wmany_track && part wmany_track ${TS:-360} tune_gains.py --tasks panda_trac
 # (cosine to a smoothed finite-difference estimate) per horizon, full vs 50-step windows, nominal and softened.
 X14="--n-envs 128 --test-envs 1024 --horizon 300 --popsize 16 --method-time-s 25 --lr 0.2 --truncate 50 --parallel --no-checkpoint --bb-budget-env-steps 28800000"
 want x14_track && part x14_track ${TS:-360} tune_gains.py --tasks panda_track --params gains $X14 --grad-envs 64 --grad-iters 45 --methods default,adam,adam:0.5,cmaes,sep_cmaes,random
-want x14_wipe && part x14_wipe ${TS:-560} tune_gains.py --tasks panda_wipe --params gains $X14 --grad-envs 32 --grad-iters 40 --soft-contact 0.3 --smooth-force --methods ${XW_M:-default,adam_proj,adam_proj_soft,cmaes,sep_cmaes}
+want x14_wipe && part x14_wipe ${TS:-500} tune_gains.py --tasks panda_wipe --params gains $X14 --grad-envs 32 --grad-iters 40 --soft-contact 0.3 --smooth-force --methods ${XW_M:-default,adam_proj,adam_proj_soft,cmaes,sep_cmaes}
 # x14_wipe (session 7): both gradient methods projected (the wipe's z stiffness starts on its lower bound, where
 # the sigmoid's derivative is ~1e-6): nominal (adam_proj) vs softened (adam_proj_soft); XW_M=... for other sets.
 # xproj_track: the 14-gain tracking optimum lies on the box corner (every stiffness at its upper, every damping
 # factor at its lower bound: session 5's CMA-ES answer); adam vs projected adam (adam_proj) side by side
 want xproj_track && part xproj_track ${TS:-330} tune_gains.py --tasks panda_track --params gains $X14 --grad-envs 64 --grad-iters 45 --methods ${XP_M:-default,adam,adam_proj,cmaes,sep_cmaes}
 want x14_iiwa && part x14_iiwa ${TS:-330} tune_gains.py --tasks iiwa_track --params gains $X14 --grad-envs 64 --grad-iters 45 --methods default,adam,cmaes,sep_cmaes,random
+# grad_wipe (session 7, issue 14): the wipe's gradient with only the pad colliding (the panda_wipe set-up's
+# contacts="tool": 2 MJX collision pairs) vs every collision of the scene (66 pairs), side by side: compile, forward,
+# value_and_grad, same loss and gradient (32 envs x 300 steps, windows of 50: the x14_wipe gradient)
+want grad_wipe && part grad_wipe ${GWI_S:-420} bench_gradients.py --task wipe --horizons 300 --batches 32 --repeat 3 --variants off/full/default/windows:50,off/full/all-contacts/windows:50
 want contact_q && part contact_q ${TS:-420} contact_gradients.py --horizons 50,100,200,300 --variants ${CQ_V:-nominal:0/50,soft_smooth:50} --n-envs 32 --pairs 64
 echo total $SECONDS s

@@ -74,7 +74,9 @@ SCRIPT = textwrap.dedent(r"""
     # 3. sim.evaluate(mesh=...): the closed-loop MJX rollout of 8 envs split over 8 devices gives the metrics of
     #    the single-device run with the same key
     import impedax.robots as R, impedax.sim as S
-    env = S.Env(R.load("panda"), task=S.Reach(), backend="mjx", randomization=S.Randomization(payload_mass=(0, 1)))
+    # the damped projector and one solver iteration: a smaller program (two compiles of it on the CPU here)
+    env = S.Env(R.load("panda"), task=S.Reach(), backend="mjx", randomization=S.Randomization(payload_mass=(0, 1)),
+                controller=S.Env.default_config(7, nullspace="damped"), solver_iterations=1, ls_iterations=1)
     ref = S.evaluate(env, n_envs=8, n_steps=4, key=jax.random.PRNGKey(3))
     sh = S.evaluate(env, n_envs=8, n_steps=4, key=jax.random.PRNGKey(3), mesh=mesh)
     out["eval_metrics"] = sorted(ref["per_env"])

@@ -266,6 +266,8 @@ def test_tool_only_contacts_are_the_same_wipe_as_all_contacts():
     others = [g for g in range(m.ngeom) if m.geom_bodyid[g] != 0 and g != pad]  # the arm's own geoms
     assert not m.geom_contype[others].any() and not m.geom_conaffinity[others].any()
     assert m.geom_conaffinity[pad] == robot.model.geom_conaffinity[pad] != 0
+    from mujoco.mjx._src.collision_driver import geom_pairs  # the candidate pairs MJX evaluates every step
+    assert (len(list(geom_pairs(env_all.model))), len(list(geom_pairs(m)))) == (66, 2)  # as docs/GUIDE.md says
     assert np.all(all_["contact_force"][100:].mean(0) > 8.0)  # pressing on the table while it wipes
     for k in ("q", "contact_force", "tau"):
         np.testing.assert_array_equal(tool[k], all_[k])
