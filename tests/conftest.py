@@ -10,8 +10,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))  # tests/reference_impl
 # with `-n 2 --dist loadfile` the workers take whole files from this queue, long ones first, short ones filling
 # the gaps at the end (xdist's default queues by number of tests: the few-test, long notebooks and distributed
 # files came late). Replaying these file times through the scheduler: 1078 s with this order, 1079 s with the
-# previous one (lower bound 1073 s). Files not listed keep their order, after these.
-LONGEST_FIRST = ["test_sim.py", "test_tuning.py", "test_notebooks.py", "test_controller.py", "test_distributed.py",
+# previous one (lower bound 1073 s). Session 7: tuning's contact fixture compiles faster (pad-only contacts:
+# its file ~477 -> 323 s, same load), so it moves after notebooks (442 s). Files not listed keep their order.
+LONGEST_FIRST = ["test_sim.py", "test_notebooks.py", "test_tuning.py", "test_controller.py", "test_distributed.py",
                  "test_cli.py", "test_kinematics.py", "test_measure.py"]
 
 

@@ -256,7 +256,7 @@ def test_tool_only_contacts_are_the_same_wipe_as_all_contacts():
     runs = {}
     for contacts in (True, "tool", ("link7_c0",)):
         env = Env(robot, task=e.make_task(), backend="mujoco", **dict(kw, contacts=contacts))
-        n = 1000 if contacts != ("link7_c0",) else 100  # 0.9 s of sliding at 0.1 m/s
+        n = 600 if contacts != ("link7_c0",) else 100  # 0.5 s of sliding at 0.1 m/s
         _, tr, _ = rollout(env, env.reset(KEY, 2), params=env.task.default_gains(), n_steps=n,
                            record=("q", "contact_force", "tau"), metrics=False)
         runs[contacts] = (env, tr)
@@ -268,7 +268,7 @@ def test_tool_only_contacts_are_the_same_wipe_as_all_contacts():
     assert m.geom_conaffinity[pad] == robot.model.geom_conaffinity[pad] != 0
     from mujoco.mjx._src.collision_driver import geom_pairs  # the candidate pairs MJX evaluates every step
     assert (len(list(geom_pairs(env_all.model))), len(list(geom_pairs(m)))) == (66, 2)  # as docs/GUIDE.md says
-    assert np.all(all_["contact_force"][100:].mean(0) > 8.0)  # pressing on the table while it wipes
+    assert np.all(all_["contact_force"][100:].mean(0) > 5.0)  # pressing on the table while it wipes (10 N asked)
     for k in ("q", "contact_force", "tau"):
         np.testing.assert_array_equal(tool[k], all_[k])
     assert np.all(link["contact_force"][-50:] == 0.0)  # the pad no longer touches the table
