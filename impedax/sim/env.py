@@ -161,9 +161,8 @@ class Env:
         m = copy.deepcopy(robot.model)
         contacts = task.contacts if contacts is None else contacts
         self.contact_geoms = None  # names of the only colliding geoms, or None: all (where contacts are on)
-        if isinstance(contacts, str) or not isinstance(contacts, (bool, np.bool_, int)):
-            self.contact_geoms = _only_colliding(m, robot, contacts)
-            contacts = True
+        if not isinstance(contacts, (bool, np.bool_, int)):  # "tool" or geom names
+            self.contact_geoms, contacts = _only_colliding(m, robot, contacts), True
         contacts = bool(contacts)
         if not contacts:
             m.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_CONTACT)
