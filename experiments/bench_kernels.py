@@ -4,8 +4,9 @@ For each case the function is compiled with ``jax.jit(f).lower(...).compile()`` 
 parsed: every instruction of the entry computation and of the computations it runs (while bodies and
 conditions, conditional branches, calls) that is not a parameter/constant/tuple/bitcast counts as one
 kernel (a GPU launch; a thunk on the CPU); fusions count once, whatever they contain. Reported per case:
-``kernels`` (the total), ``fusions``, ``library_calls`` (custom calls: LAPACK/cuSOLVER/cuBLAS..., and
-unfused ``dot``/``convolution``, which XLA runs through Eigen/cuBLAS), ``while_loops``, ``conditionals``,
+``kernels`` (the total), ``fusions``, ``library_calls`` (custom calls: LAPACK/cuSOLVER/cuBLAS..., unfused
+``dot``/``convolution``, which XLA runs through Eigen/cuBLAS, and the CPU's library fusions: YNNPACK takes
+``reduce`` s, ~0.4 ms each at batch 256 under ``vmap``), ``while_loops``, ``conditionals``,
 ``other_unfused`` (copies, transposes, ... by opcode) and the custom-call targets.
 
 The CPU's HLO differs from a GPU's (XLA fuses differently), but library calls and unfused ops show up on
@@ -44,6 +45,8 @@ CASES = ("projector-damped", "projector-exact-cholesky", "step-damped", "step-ex
 _TRIVIAL = {"parameter", "constant", "get-tuple-element", "tuple", "bitcast", "after-all", "partition-id",
             "replica-id", "opt-barrier"}
 _LIBRARY = {"custom-call", "dot", "convolution", "fft", "triangular-solve", "cholesky"}
+#: fusions run by a library on the CPU (backend_config ``"kind":"__ynn_fusion"`` and the like)
+_LIBRARY_FUSION = re.compile(r'"kind":"(__(?:ynn|xnn|onednn)\w*)"')
 _HEADER = re.compile(r"^(ENTRY\s+)?%?([\w.\-]+)\s.*\{\s*$")
 _OP = re.compile(r"^\s*(?:ROOT\s+)?%?[\w.\-]+\s*=\s*.*?\s([a-z][\w\-]*)\((.*)$")
 
@@ -172,7 +175,11 @@ def count_kernels(hlo_text: str) -> dict:
     other, targets, kinds = Counter(), Counter(), Counter()
     for op, line in _kernels(hlo_text):
         c["kernels"] += 1
-        if op == "fusion":
+        lib = _LIBRARY_FUSION.search(line) if op == "fusion" else None
+        if lib:  # a fusion XLA's CPU backend hands to a library (YNNPACK, XNNPACK, oneDNN): a library call
+            c["library_calls"] += 1
+            targets[lib.group(1)] += 1
+        elif op == "fusion":
             c["fusions"] += 1
             k = re.search(r"kind=(k\w+)", line)
             kinds[k.group(1) if k else "?"] += 1
@@ -258,9 +265,20 @@ class _LegacyLinalg:
         return a.T @ y
 
 
+def _reduce_sum(x, axis, keepdims=False):
+    """``small_sum`` as the ``reduce`` it replaced (session 8): ``--impl reduce``."""
+    import jax.numpy as jnp
+
+    return jnp.sum(x, axis=axis, keepdims=keepdims)
+
+
+_SMALL_SUM_USERS = ("impedax.linalg", "impedax.orientation", "impedax.faults")
+
+
 class use_impl:
     """Context manager: ``"legacy"`` patches the 922ba4b projectors into ``impedax.nullspace`` and the
-    922ba4b matrix-vector products into ``impedax.controller``."""
+    922ba4b matrix-vector products into ``impedax.controller``; ``"reduce"`` the sums over small axes as
+    ``jnp.sum`` (XLA ``reduce``; the CPU hands them to YNNPACK) instead of ``impedax.linalg.small_sum``."""
 
     def __init__(self, impl: str):
         self.impl = impl
@@ -269,8 +287,17 @@ class use_impl:
         from impedax import controller as ctl
         from impedax import nullspace as ns
 
+        import importlib
+
+        import jax
+
+        jax.clear_caches()  # impedax.step's jit would reuse a trace of another impl
         self.saved = (ns.project_damped, ns.project_exact_cholesky, getattr(ctl, "la", None))
-        if self.impl == "legacy":
+        self.sums = {m: importlib.import_module(m).small_sum for m in _SMALL_SUM_USERS}
+        if self.impl == "reduce":
+            for m in _SMALL_SUM_USERS:
+                importlib.import_module(m).small_sum = _reduce_sum
+        elif self.impl == "legacy":
             ns.project_damped, ns.project_exact_cholesky = _legacy_project_damped, _legacy_project_exact_cholesky
             if hasattr(ctl, "la"):
                 ctl.la = _LegacyLinalg
@@ -282,9 +309,16 @@ class use_impl:
         from impedax import controller as ctl
         from impedax import nullspace as ns
 
+        import importlib
+
         ns.project_damped, ns.project_exact_cholesky, la = self.saved
         if la is not None:
             ctl.la = la
+        for m, fn in self.sums.items():
+            importlib.import_module(m).small_sum = fn
+        import jax
+
+        jax.clear_caches()
         return False
 
 
@@ -389,7 +423,8 @@ def main():
     p = bc.parser(__doc__.split("\n")[0], "results/kernels")
     p.add_argument("--cases", default=",".join(CASES), help="comma-separated (default: %(default)s)")
     p.add_argument("--mjx", action="store_true", help="add the mjx-step case (compiles an MJX step)")
-    p.add_argument("--impl", default="current", help="current,legacy (legacy: the 922ba4b projectors)")
+    p.add_argument("--impl", default="current",
+                   help="current,legacy,reduce (legacy: the 922ba4b projectors; reduce: jnp.sum for small sums)")
     p.add_argument("--batches", default="64", help="comma-separated batch sizes (default 64)")
     p.add_argument("--time", action="store_true", help="also time each case in a lax.scan")
     p.add_argument("--steps", type=int, default=None, help="scan length for --time (default 1000; mjx 100)")

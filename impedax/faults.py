@@ -45,6 +45,7 @@ import jax
 import jax.numpy as jnp
 
 from impedax import schema
+from impedax.linalg import small_sum
 from impedax.validation import QUAT_MIN_NORM2
 
 
@@ -54,7 +55,7 @@ def _finite(x):
 
 def quaternion_ok(q):
     """``True`` for a finite quaternion of non-zero norm (``|q|^2 > 1e-12``); NaN gives ``False``."""
-    return _finite(q) & (jnp.sum(q * q, axis=-1) > QUAT_MIN_NORM2)
+    return _finite(q) & (small_sum(q * q, -1) > QUAT_MIN_NORM2)
 
 
 def _any(parts):
@@ -82,7 +83,7 @@ def sanitize(obj, names=None, fallback=None):
         safe[f.name] = jnp.where(ok, x, fb)
         parts.append(~ok)
         if f.quaternion:
-            parts.append(jnp.sum(safe[f.name] ** 2, axis=-1, keepdims=True) <= QUAT_MIN_NORM2)
+            parts.append(small_sum(safe[f.name] ** 2, -1, keepdims=True) <= QUAT_MIN_NORM2)
     return _any(parts), obj.replace(**safe)
 
 
@@ -123,7 +124,7 @@ def hold_command(command, state, damping_rule):
         if f.non_negative:
             o = o & (x >= 0)
         if f.quaternion:  # one reduction: |q|^2 is non-finite if any entry is, and must exceed the floor
-            n2 = jnp.sum(x * x, axis=-1, keepdims=True)
+            n2 = small_sum(x * x, -1, keepdims=True)
             o = jnp.isfinite(n2) & (n2 > QUAT_MIN_NORM2)
         ok[f.name] = o
         parts.append(~o)

@@ -27,6 +27,16 @@ def _sum(terms):
     return acc
 
 
+def small_sum(x, axis: int, keepdims: bool = False):
+    """``jnp.sum(x, axis)`` over a small static axis as unrolled adds of its slices (``lax.split``: its
+    transpose is one concatenate, not a zero-padded copy per slice). No ``reduce`` op: XLA's CPU backend
+    hands reductions to a library (YNNPACK) whose per-call overhead is ~0.4 ms at batch 256 under
+    ``vmap``, where the adds fuse into the surrounding elementwise kernel (GPU and CPU alike)."""
+    axis = axis % x.ndim
+    total = _sum(jax.lax.split(x, [1] * x.shape[axis], axis=axis))
+    return total if keepdims else jnp.squeeze(total, axis)
+
+
 def _mat(a):
     """(m, n) array -> m rows of n scalars (static slices)."""
     m, n = a.shape[-2:]
@@ -71,7 +81,7 @@ def _substitute(L, inv_diag, b):
 def gram(a, shift=None):
     """``a a^T (+ shift I)`` of a small (m, n) matrix: symmetric (m, m), a broadcast product and a sum (no dot);
     ``shift`` a scalar."""
-    g = jnp.sum(a[:, None, :] * a[None, :, :], axis=-1)
+    g = small_sum(a[:, None, :] * a[None, :, :], -1)
     return g if shift is None else g + shift * jnp.eye(a.shape[0], dtype=g.dtype)
 
 
@@ -112,7 +122,7 @@ def _cholesky_solve_jvp(primals, tangents):
     rhs = jnp.zeros_like(x) if type(db) is SymbolicZero else db
     if type(da) is not SymbolicZero:  # whole-array products (see _spd_project_jvp): S(da) x
         sym = jnp.tril(da) + jnp.swapaxes(jnp.tril(da, -1), -1, -2)
-        rhs = rhs - (jnp.sum(sym * x[None, :], axis=1) if x.ndim == 1 else jnp.sum(sym[:, :, None] * x[None], 1))
+        rhs = rhs - (small_sum(sym * x[None, :], 1) if x.ndim == 1 else small_sum(sym[:, :, None] * x[None], 1))
     return x, jnp.stack(_substitute(L, inv_diag, [rhs[i] for i in range(m)]), axis=0)
 
 
@@ -126,12 +136,12 @@ def cholesky_solve_autodiff(a, b):
 
 def _aJt(J, x):
     """``J^T x`` for an (m, n) array J and an (m,) array x, as a broadcast product and a sum over m."""
-    return jnp.sum(J * x[:, None], axis=0)
+    return small_sum(J * x[:, None], 0)
 
 
 def _aJ(J, v):
     """``J v`` for an (m, n) array J and an (n,) array v, as a broadcast product and a sum over n."""
-    return jnp.sum(J * v[None, :], axis=1)
+    return small_sum(J * v[None, :], 1)
 
 
 def _project(J, t, shift):
@@ -141,7 +151,7 @@ def _project(J, t, shift):
     transposes them into outer products, not into one zero-padded copy of J per entry); the m x m factor
     and substitutions are unrolled scalar code."""
     m = J.shape[0]
-    G = jnp.sum(J[:, None, :] * J[None, :, :], axis=-1) + shift * jnp.eye(m, dtype=J.dtype)
+    G = small_sum(J[:, None, :] * J[None, :, :], -1) + shift * jnp.eye(m, dtype=J.dtype)
     L, inv_diag = _factor(_mat(G))
     x = jnp.stack(_substitute(L, inv_diag, _vec(_aJ(J, t))))
     return t - _aJt(J, x), x, (L, inv_diag)

@@ -10,13 +10,14 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import numpy as np
+from impedax.linalg import small_sum
 
 _SMALL = 1e-12
 
 
 def normalize(q):
     """Unit quaternion of ``q`` (w, x, y, z); the zero quaternion maps to identity instead of NaN."""
-    n2 = jnp.sum(q * q, axis=-1, keepdims=True)
+    n2 = small_sum(q * q, -1, keepdims=True)
     ok = n2 > _SMALL
     safe = jnp.where(ok, n2, 1.0)
     ident = jnp.zeros_like(q).at[..., 0].set(1.0)
@@ -72,7 +73,7 @@ def log(q):
     q = normalize(q)
     q = jnp.where(q[..., :1] < 0, -q, q)  # shortest rotation: w >= 0
     w, v = q[..., 0], q[..., 1:]
-    n2 = jnp.sum(v * v, axis=-1)
+    n2 = small_sum(v * v, -1)
     small = n2 < 1e-10
     n = jnp.sqrt(jnp.where(small, 1.0, n2))
     scale_big = 2.0 * jnp.arctan2(n, w) / n
@@ -98,7 +99,7 @@ def slerp(q0, q1, t):
     The result is renormalised.
     """
     t = jnp.asarray(t, q0.dtype)[..., None]
-    d = jnp.sum(q0 * q1, axis=-1, keepdims=True)
+    d = small_sum(q0 * q1, -1, keepdims=True)
     absd = jnp.abs(d)
     near = absd >= 1.0 - 1e-6
     theta = jnp.arccos(jnp.where(near, 0.5, absd))

@@ -10,8 +10,10 @@ import pytest
 
 from experiments import bench_kernels as bk
 
-# case: {count: ceiling}; measured (jax 0.10.2 CPU, batch 64): projector 24 kernels / 0 library calls, step 66 / 0,
-# reverse pass of the projector 34-35 / 0 (922ba4b's linear algebra: 23-24 / 3, 66-67 / 6, 94-123 / 7)
+# case: {count: ceiling}; measured (jax 0.10.2 CPU, batch 64): projector 24 kernels / 0 library calls, step 56 / 0,
+# reverse pass of the projector 33 / 0 (922ba4b's linear algebra: 23-24 / 3, 66-67 / 6, 94-123 / 7). Library calls
+# include the CPU's YNNPACK fusions: a jnp.sum over a small axis (before session 8) was 1 of them here, 6-10 at
+# batch 256-1024 (bench_kernels --impl reduce), and doubled the step's CPU time.
 CEILINGS = {
     "projector-damped": dict(kernels=27, library_calls=0, while_loops=0, other_unfused=0),
     "projector-exact-cholesky": dict(kernels=27, library_calls=0, while_loops=0, other_unfused=0),
