@@ -16,10 +16,13 @@ Ratios are env-steps/s of each row over ``physics`` (goal for impedax: >= 0.95).
 control period (``physics_substeps`` physics steps; 1 for the embedded models at 1 kHz).
 
 MuJoCo C (``--c``, batches ``--c-batches``, CPU): ``physics`` (``mj_step1``, ``ctrl = qfrc_bias``,
-``mj_step2`` per env) vs ``impedax`` (``impedax.sim.rollout`` on the C backend: per env ``mj_step1``,
-``mj_jacSite``, ``mj_fullM`` (only where the control function reads the mass matrix) and raw array
-copies, then one jitted batched measurement + controller call per control step), and
-``impedax-packed``: an independent loop with the controller as one AOT-compiled batched
+``mj_step2`` per env), ``physics+gather`` (the same with the C backend's per-env gathering of the raw
+kinematics, ``CBackend.sense``, but no controller call: the per-env Python cost) vs ``impedax``
+(``impedax.sim.rollout`` on the C backend, its default gather: one copy per env of the span of MuJoCo's buffer
+that holds qpos, qvel and the frames, the Jacobians formed in the jitted call), ``impedax-fields`` (the same
+with ``CBackend(gather="fields")``: one copy per field and ``mj_jacSite``; both: per env ``mj_step1``, ``mj_fullM``
+only where the control function reads the mass matrix, then one jitted batched measurement + controller call
+per control step), and ``impedax-packed``: an independent loop with the controller as one AOT-compiled batched
 executable over packed arrays (``impedax.realtime``'s layouts; a cross-check of the same closed loop, see
 ``_packed_c_loop``).
 
@@ -146,6 +149,7 @@ def c_rows(a):
     import numpy as np
 
     import impedax.sim as sim
+    from impedax.sim.c_backend import CBackend
 
     env = _env(a.robot, "mujoco", a.iterations, a.ls_iterations, a.no_limits)
     m = env.model
@@ -170,8 +174,25 @@ def c_rows(a):
                         mujoco.mj_step(m, d)
             return None
 
-        variants = {"physics": physics,
+        engine = env.engine
+        gathered = engine.batch(B, state.model)
+
+        def physics_gather():  # the C backend's own per-env gathering (sense), no controller call
+            gathered.load(state.physics)
+            for _ in range(n_steps):
+                engine.sense(gathered, mass=False)
+                for mb, d, *_ in gathered.envs:
+                    d.ctrl[act] = d.qfrc_bias[dofs]
+                    mujoco.mj_step2(mb, d)
+                    for _ in range(sub - 1):
+                        mujoco.mj_step(mb, d)
+
+        env_fields = _env(a.robot, "mujoco", a.iterations, a.ls_iterations, a.no_limits)
+        env_fields.engine = CBackend(env_fields.layout, gather="fields")
+        variants = {"physics": physics, "physics+gather": physics_gather,
                     "impedax": lambda: sim.rollout(env, state, n_steps=n_steps, record=(), metrics=False)[0].time,
+                    "impedax-fields": lambda: sim.rollout(env_fields, state, n_steps=n_steps, record=(),
+                                                          metrics=False)[0].time,
                     "impedax-packed": _packed_c_loop(env, state, datas, n_steps)}
         res = {}
         for name, fn in variants.items():

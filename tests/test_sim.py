@@ -370,6 +370,45 @@ def test_c_backend_gathers_mass_matrix_only_when_read(panda, reach_env):
     np.testing.assert_allclose(batch.mass, full, rtol=0, atol=1e-12)
 
 
+@pytest.mark.parametrize("scene", ["default", "pair"])
+def test_c_backend_block_gather_matches_mujoco_and_field_gather(scene):
+    """The C loop's default gather (one copy of MuJoCo's kinematics span per env, Jacobians from the joint axes
+    and anchors) gives the measurements of ``impedax.measure.measure_mujoco`` (MuJoCo's ``mj_jacSite``, site
+    frames; the independent oracle) and the same closed loop as the field-by-field gather."""
+    import mujoco
+
+    from impedax.measure import measure_mujoco
+    from impedax.sim.c_backend import CBackend
+
+    robot = load("panda") if scene == "default" else load("panda", scene="pair")
+    env = Env(robot, task=Reach(), randomization=Randomization.robust())
+    fields = CBackend(env.layout, gather="fields")
+    assert env.engine.block is not None and fields.block is None
+    rng = np.random.default_rng(3)
+    m = env.model
+    qpos = m.qpos0 + rng.uniform(-1.0, 1.0, (3, m.nq))
+    state = env.reset(KEY, 3)
+    got, ref = env.engine.measure_at(qpos, state.model), fields.measure_at(qpos, state.model)
+    for b in range(3):
+        d = mujoco.MjData(m)
+        d.qpos[:] = qpos[b]
+        mujoco.mj_forward(m, d)
+        for a, arm in enumerate(env.arms):
+            want = measure_mujoco(m, d, arm)
+            for name in ("q", "position", "orientation", "jacobian"):
+                np.testing.assert_allclose(np.asarray(getattr(got, name))[b, a], getattr(want, name), rtol=0,
+                                           atol=1e-12, err_msg=name)
+    for name in ("q", "dq", "position", "orientation", "jacobian", "mass_matrix", "bias"):
+        np.testing.assert_allclose(np.asarray(getattr(got, name)), np.asarray(getattr(ref, name)), rtol=0, atol=1e-12)
+    # the same closed loop (per-env randomized models; a wrench disturbance from the task's default)
+    _, tr, _ = rollout(env, state, n_steps=200, record=("tau", "q"))
+    env_f = Env(robot, task=Reach(), randomization=Randomization.robust())
+    env_f.engine = fields
+    _, tr_f, _ = rollout(env_f, state, n_steps=200, record=("tau", "q"))
+    np.testing.assert_allclose(tr["q"], tr_f["q"], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(tr["tau"], tr_f["tau"], rtol=0, atol=1e-6)
+
+
 # ------------------------------------------------------------------------------------------------ MJX
 
 

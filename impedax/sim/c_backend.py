@@ -2,12 +2,15 @@
 
 ``SimState.physics`` is a :class:`~impedax.sim.state.PhysicsState` (numpy, B leading). One control period:
 ``mj_step1`` of every env (position/velocity stages), their raw kinematics copied into (B, ...) buffers
-(``mj_jacSite``, ``qfrc_bias``, body and site poses; ``mj_fullM`` only where the control function reads
-the mass matrix: decided once per control function by dead-code elimination of its traced jaxpr), ONE
-jitted call that turns them into measurements
-(:meth:`CBackend.measure`, the same math as :func:`impedax.measure.measure_mujoco`) and runs the caller's
-control function for the whole batch, then per env ``ctrl``/``xfrc_applied``, ``mj_step2``,
-``substeps - 1`` ``mj_step`` s and the contact force readout (``mj_contactForce``).
+(by default one copy per env of the span of MuJoCo's buffer that holds qpos, qvel and the body, joint and
+site frames, plus ``qfrc_bias``; ``gather="fields"``: field by field and ``mj_jacSite``; ``mj_fullM`` only
+where the control function reads the mass matrix: decided once per control function by dead-code
+elimination of its traced jaxpr), ONE jitted call that turns them into measurements
+(:meth:`CBackend.measure`, the quantities of :func:`impedax.measure.measure_mujoco`, the site Jacobians
+formed from the joint axes and anchors) and runs the caller's control function for the whole batch, then
+per env ``ctrl``/``xfrc_applied``, ``mj_step2``, ``substeps - 1`` ``mj_step`` s and the contact force
+readout (``mj_contactForce``). Every per-env array view is made once per batch (an ``MjData`` attribute
+access builds a new array object each time: ~0.4 us, the loop's largest Python cost after the copies).
 
 Inside :meth:`CBackend.loop` the physics stays in the ``MjData`` between steps (the carried ``physics``
 is a :class:`Live` token) and is copied out once, when the loop ends; ``step`` outside a loop returns a
@@ -18,6 +21,7 @@ fields were drawn per env (``ModelParams.randomized``); the ``MjData`` are reuse
 from __future__ import annotations
 
 import copy
+import ctypes
 from typing import Optional
 
 import jax
@@ -26,6 +30,8 @@ import mujoco
 import numpy as np
 
 from impedax import orientation as ori
+from impedax.measure import _static_joint_info
+from impedax.linalg import small_sum
 from impedax.sim.backend import Layout, flange_xfrc
 from impedax.sim.state import PhysicsState
 from impedax.types import Measurement
@@ -39,17 +45,54 @@ class Live:
 
 
 def raw_fields(m: mujoco.MjModel, n_arms: int):
-    """(name, per-env shape) of the raw quantities the C loop gathers (one (B, ...) buffer each; the mass
-    matrix has a buffer of its own: the C loop fills it only where the control function reads it)."""
+    """(name, per-env shape) of the raw quantities the C loop gathers field by field (``gather="fields"``: one
+    (B, ...) buffer each; the mass matrix has a buffer of its own: the C loop fills it only where the control
+    function reads it)."""
     return (("qpos", (m.nq,)), ("qvel", (m.nv,)), ("qfrc_bias", (m.nv,)), ("site_xpos", (m.nsite, 3)),
             ("xpos", (m.nbody, 3)), ("xmat", (m.nbody, 9)), ("xquat", (m.nbody, 4)),
             ("jacp", (n_arms, 3, m.nv)), ("jacr", (n_arms, 3, m.nv)))
 
 
+#: what ``gather="block"`` reads from MuJoCo's kinematics (the Jacobian is formed from the joint axes and anchors)
+BLOCK_FIELDS = ("qpos", "qvel", "xpos", "xquat", "xmat", "xanchor", "xaxis", "site_xpos")
+_BLOCK_MAX = 1 << 16  # doubles: a span larger than this is copied field by field
+
+
+def block_layout(datas):
+    """``{field: (offset, size)}`` in float64 units of :data:`BLOCK_FIELDS` inside the one contiguous span of
+    every ``MjData`` that holds them all, and the span's length; ``None`` where they do not lie at the same
+    offsets of every env's buffer (MuJoCo allocates them in one arena, in a fixed order; this is checked, not
+    assumed)."""
+    layout = None
+    for d in datas:
+        arrays = {k: getattr(d, k) for k in BLOCK_FIELDS}
+        if any(a.dtype != np.float64 or not a.flags.c_contiguous for a in arrays.values()):
+            return None
+        addr = {k: a.__array_interface__["data"][0] for k, a in arrays.items()}
+        lo = min(addr.values())
+        if any((x - lo) % 8 for x in addr.values()):
+            return None
+        here = {k: ((addr[k] - lo) // 8, arrays[k].size) for k in BLOCK_FIELDS}
+        span = max(o + n for o, n in here.values())
+        if span > _BLOCK_MAX or (layout is not None and (here, span) != layout):
+            return None
+        layout = (here, span)
+    return layout
+
+
+def _block_view(d, span: int) -> np.ndarray:
+    """A float64 view of ``span`` values of ``d``'s buffer from the first of :data:`BLOCK_FIELDS` (keeps ``d``
+    alive)."""
+    lo = min(getattr(d, k).__array_interface__["data"][0] for k in BLOCK_FIELDS)
+    view = np.ctypeslib.as_array((ctypes.c_double * span).from_address(lo))
+    view.flags.writeable = False
+    return view
+
+
 class _Batch:
     """Per-env ``MjModel``/``MjData`` and the (B, ...) raw buffers the loop writes into."""
 
-    def __init__(self, layout: Layout, B: int, mp):
+    def __init__(self, layout: Layout, B: int, mp, block=None):
         base = layout.model
         self.models = []
         for b in range(B):
@@ -64,10 +107,28 @@ class _Batch:
         self.sites = [int(s) for s in layout.sites]
         self.table = set(int(g) for g in layout.table_geoms)
         m, A = base, layout.n_arms
-        self.state = {k: np.zeros((B,) + s) for k, s in raw_fields(m, A)}  # what the jitted call receives
+        # the block gather where every env's buffer has the backend's block layout (else field by field)
+        found = block_layout(self.datas) if block is not None else None
+        self.block = found if found is not None and found == block else None
+        if self.block is not None:  # one copy of the kinematics' span per env, plus qfrc_bias
+            self.state = {"block": np.zeros((B, found[1])), "qfrc_bias": np.zeros((B, m.nv))}
+            sources = [(_block_view(d, found[1]), d.qfrc_bias) for d in self.datas]  # views: made once
+            names = ("block", "qfrc_bias")
+        else:
+            self.state = {k: np.zeros((B,) + s) for k, s in raw_fields(m, A)}
+            names = [k for k, _ in raw_fields(m, A) if not k.startswith("jac")]
+            sources = [tuple(getattr(d, k) for k in names) for d in self.datas]
         self.mass = np.zeros((B, m.nv, m.nv))  # filled only where the control function reads it
-        self.raw = dict(self.state, mass=self.mass)
+        self.raw = dict(self.state, mass=self.mass)  # what the jitted call receives: state, mass
         self.ctrl = np.zeros((B, m.nu))
+        # per env, made once (every MjData attribute access builds a new array object): (model, data, the raw
+        # copies as (destination row, source view) pairs, the mj_jacSite arguments (fields gather only), the
+        # mass-matrix row, the ctrl view and its row of self.ctrl)
+        jac_sites = () if self.block is not None else tuple(enumerate(self.sites))
+        self.envs = [(mb, d, tuple((self.state[k][b], src) for k, src in zip(names, sources[b])),
+                      tuple((self.state["jacp"][b, i], self.state["jacr"][b, i], s) for i, s in jac_sites),
+                      self.mass[b], d.ctrl, self.ctrl[b])
+                     for b, (mb, d) in enumerate(zip(self.models, self.datas))]
         self.disturbed = np.zeros(B, bool)  # xfrc_applied set in the last step
         self.version = 0  # bumped by every step: a Live token of an older step is stale
 
@@ -105,8 +166,20 @@ class CBackend:
     name = "mujoco"
     traceable = False
 
-    def __init__(self, layout: Layout):
+    def __init__(self, layout: Layout, gather: str = "block"):
+        """``gather``: how the raw kinematics leave each ``MjData`` per step: ``"block"`` (default) one copy of
+        the contiguous span of MuJoCo's buffer that holds qpos, qvel and the body, joint and site frames
+        (where every env's buffer has the same layout: checked), the site Jacobians formed from the joint
+        axes and anchors in the jitted call; ``"fields"``: one copy per field and ``mj_jacSite`` per arm."""
+        if gather not in ("block", "fields"):
+            raise ValueError(f"gather must be 'block' or 'fields', got {gather!r}")
         self.layout = layout
+        self.gather = gather
+        self.block = block_layout([mujoco.MjData(layout.model)]) if gather == "block" else None
+        m = layout.model
+        info = [_static_joint_info(m.jnt_type, m.dof_jntid, m.jnt_bodyid, m.body_parentid, int(m.site_bodyid[s]), d)
+                for s, d in zip(layout.sites, layout.dof_adr)]
+        self._jid, self._hinge, self._moves = (np.stack(x) for x in zip(*info))  # (A, n) each
         self._shared = {}  # B -> _Batch of the env's own model
         self._last = None  # (ModelParams, _Batch) of the last per-env-randomized state
         self._jitted = {}  # control fn -> jitted measurement + control
@@ -129,10 +202,10 @@ class CBackend:
         """The ``_Batch`` of ``B`` envs with model fields ``model`` (reused while the same ones come back)."""
         if not model.randomized:
             if B not in self._shared:
-                self._shared[B] = _Batch(self.layout, B, model)
+                self._shared[B] = _Batch(self.layout, B, model, self.block)
             return self._shared[B]
         if self._last is None or self._last[0] is not model:
-            self._last = (model, _Batch(self.layout, B, model))
+            self._last = (model, _Batch(self.layout, B, model, self.block))
         return self._last[1]
 
     # ------------------------------------------------------------------------------------ one period
@@ -144,51 +217,69 @@ class CBackend:
         dtype = jnp.result_type(float)
         raw = {k: jnp.asarray(v, dtype) for k, v in raw.items()}
         sites, bases = L.sites, L.bases
+        if "block" in raw:  # the block gather: fields sliced out at their static offsets
+            m, offsets = L.model, self.block[0]
+            shapes = dict(qpos=(m.nq,), qvel=(m.nv,), xpos=(m.nbody, 3), xquat=(m.nbody, 4), xmat=(m.nbody, 9),
+                          xanchor=(m.njnt, 3), xaxis=(m.njnt, 3), site_xpos=(m.nsite, 3))
+            blk = raw.pop("block")
+            raw.update({k: blk[:, o:o + n].reshape((-1,) + shapes[k]) for k, (o, n) in offsets.items()})
+            jacp, jacr = self._site_jacobians(raw["xanchor"], raw["xaxis"], raw["site_xpos"][:, sites])
+        else:
+            take = jax.vmap(lambda j, d: j[:, :, d], in_axes=(1, 0), out_axes=1)  # (B, A, 3, nv) -> (B, A, 3, n)
+            jacp, jacr = take(raw["jacp"], L.dof_adr), take(raw["jacr"], L.dof_adr)
         rot_t = jnp.swapaxes(raw["xmat"][:, bases].reshape(-1, len(bases), 3, 3), -1, -2)  # (B, A, 3, 3)
-        position = jnp.einsum("baij,baj->bai", rot_t, raw["site_xpos"][:, sites] - raw["xpos"][:, bases])
-        take = jax.vmap(lambda j, d: j[:, :, d], in_axes=(1, 0), out_axes=1)  # (B, A, 3, nv) -> (B, A, 3, n)
-        jac = jnp.concatenate([rot_t @ take(raw["jacp"], L.dof_adr), rot_t @ take(raw["jacr"], L.dof_adr)], -2)
+        # products as elementwise sums over the 3 axis (no dot: a library call per product on the CPU)
+        position = small_sum(rot_t * (raw["site_xpos"][:, sites] - raw["xpos"][:, bases])[..., None, :], -1)
+        rotate = lambda j: small_sum(rot_t[..., None] * j[..., None, :, :], -2)  # noqa: E731  (R^T j)
+        jac = jnp.concatenate([rotate(jacp), rotate(jacr)], -2)
         q_site = ori.multiply(raw["xquat"][:, L.flange_bodies], jnp.asarray(L.model.site_quat[sites], dtype))
         orientation = ori.multiply(ori.conjugate(raw["xquat"][:, bases]), q_site)
         mass = jax.vmap(lambda d: raw["mass"][:, d[:, None], d[None, :]], out_axes=1)(L.dof_adr)
         return Measurement(q=raw["qpos"][:, L.qpos_adr], dq=raw["qvel"][:, L.dof_adr], position=position,
                            orientation=orientation, jacobian=jac, mass_matrix=mass, bias=raw["qfrc_bias"][:, L.dof_adr])
 
+    def _site_jacobians(self, xanchor, xaxis, site_pos):
+        """World-frame site Jacobians (B, A, 3, n) x 2 of the arms' dofs from the joint anchors and axes (B, njnt,
+        3) and the sites' positions (B, A, 3): ``axis x (p - anchor)`` / ``axis`` for a hinge that moves the
+        site, ``axis`` / 0 for a slide, 0 for a joint off the site's path (``mj_jacSite``'s columns)."""
+        axis, anchor = xaxis[:, self._jid], xanchor[:, self._jid]  # (B, A, n, 3)
+        hinge = jnp.asarray(self._hinge)[..., None]
+        moves = jnp.asarray(self._moves, axis.dtype)[..., None]
+        jacp = jnp.where(hinge, jnp.cross(axis, site_pos[:, :, None, :] - anchor), axis) * moves
+        jacr = jnp.where(hinge, axis, 0.0) * moves
+        return jnp.swapaxes(jacp, -1, -2), jnp.swapaxes(jacr, -1, -2)
+
     def sense(self, batch: _Batch, mass: bool = True):
         """``mj_step1`` of every env; the raw quantities in ``batch.raw`` (also usable
         after ``mj_forward``); ``mass=False``: no ``mj_fullM`` (the control function does not read it)."""
-        raw = batch.raw
-        jp, jr, M = raw["jacp"], raw["jacr"], raw["mass"]
-        qp, qv, qb, sx, xp, xm, xq = (raw[k] for k in ("qpos", "qvel", "qfrc_bias", "site_xpos", "xpos", "xmat",
-                                                       "xquat"))
-        sites = tuple(enumerate(batch.sites))
         step1, jac, full = mujoco.mj_step1, mujoco.mj_jacSite, mujoco.mj_fullM
-        for b, (m, d) in enumerate(zip(batch.models, batch.datas)):  # _gather inlined: the hot loop
+        for m, d, copies, jacs, mass_row, _, _ in batch.envs:  # the hot loop: cached views, no attribute access
             step1(m, d)
-            for i, s in sites:
-                jac(m, d, jp[b, i], jr[b, i], s)
+            for jp, jr, s in jacs:
+                jac(m, d, jp, jr, s)
             if mass:
-                full(m, d, M[b])
-            qp[b], qv[b], qb[b] = d.qpos, d.qvel, d.qfrc_bias
-            sx[b], xp[b], xm[b], xq[b] = d.site_xpos, d.xpos, d.xmat, d.xquat
-        return raw
+                full(m, d, mass_row)
+            for dst, src in copies:
+                dst[...] = src
+        return batch.raw
 
     @staticmethod
-    def _gather(batch, b, m, d):
-        raw = batch.raw
-        for i, s in enumerate(batch.sites):
-            mujoco.mj_jacSite(m, d, raw["jacp"][b, i], raw["jacr"][b, i], s)
-        mujoco.mj_fullM(m, d, raw["mass"][b])
-        raw["qpos"][b], raw["qvel"][b], raw["qfrc_bias"][b] = d.qpos, d.qvel, d.qfrc_bias
-        raw["site_xpos"][b], raw["xpos"][b], raw["xmat"][b], raw["xquat"][b] = d.site_xpos, d.xpos, d.xmat, d.xquat
+    def _gather(batch, b):
+        """Env ``b``'s raw quantities (after ``mj_forward``), with the mass matrix."""
+        m, d, copies, jacs, mass_row, _, _ = batch.envs[b]
+        for jp, jr, s in jacs:
+            mujoco.mj_jacSite(m, d, jp, jr, s)
+        mujoco.mj_fullM(m, d, mass_row)
+        for dst, src in copies:
+            dst[...] = src
 
     def measure_at(self, qpos, model) -> Measurement:
         """(B, A, ...) measurements of envs at rest at ``qpos`` (``mj_forward``; used by ``Env.reset``)."""
-        batch = _Batch(self.layout, qpos.shape[0], model)
+        batch = _Batch(self.layout, qpos.shape[0], model, self.block)
         for b, (m, d) in enumerate(zip(batch.models, batch.datas)):
             d.qpos[:] = qpos[b]
             mujoco.mj_forward(m, d)
-            self._gather(batch, b, m, d)
+            self._gather(batch, b)
         return self.measure(batch.raw)
 
     def _control_call(self, control, batch: _Batch, inputs):
@@ -218,18 +309,25 @@ class CBackend:
         cf = np.zeros((B, A))
         touch = (disturbed | batch.disturbed).tolist() if disturbed.any() or batch.disturbed.any() else None
         more = range(L.substeps - 1)
-        for b, (m, d) in enumerate(zip(batch.models, batch.datas)):
-            d.ctrl[:] = ctrl[b]
-            if touch is not None and touch[b]:
-                d.xfrc_applied[:] = 0.0
-                if disturbed[b]:
-                    d.xfrc_applied[L.flange_bodies] = flange_xfrc(np, w[b], d.site_xpos[L.sites], d.xipos[L.flange_bodies],
-                                                                  d.xmat[L.bases].reshape(-1, 3, 3))
-            mujoco.mj_step2(m, d)
-            for _ in more:
-                mujoco.mj_step(m, d)
-            if batch.table:
-                cf[b] = self._contact_force_one(batch, m, d)
+        if touch is None and not batch.table and not more:  # the common case: one lean loop
+            step2 = mujoco.mj_step2
+            for m, d, _, _, _, ctrl_view, ctrl_row in batch.envs:
+                ctrl_view[...] = ctrl_row
+                step2(m, d)
+        else:
+            for b, (m, d, _, _, _, ctrl_view, ctrl_row) in enumerate(batch.envs):
+                ctrl_view[...] = ctrl_row
+                if touch is not None and touch[b]:
+                    d.xfrc_applied[:] = 0.0
+                    if disturbed[b]:
+                        d.xfrc_applied[L.flange_bodies] = flange_xfrc(np, w[b], d.site_xpos[L.sites],
+                                                                      d.xipos[L.flange_bodies],
+                                                                      d.xmat[L.bases].reshape(-1, 3, 3))
+                mujoco.mj_step2(m, d)
+                for _ in more:
+                    mujoco.mj_step(m, d)
+                if batch.table:
+                    cf[b] = self._contact_force_one(batch, m, d)
         batch.disturbed = disturbed
         batch.version += 1
         physics = Live(batch, batch.version) if self._live else batch.read()
