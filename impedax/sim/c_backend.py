@@ -81,8 +81,8 @@ def block_layout(datas):
 
 
 def _block_view(d, span: int) -> np.ndarray:
-    """A float64 view of ``span`` values of ``d``'s buffer from the first of :data:`BLOCK_FIELDS` (keeps ``d``
-    alive)."""
+    """A float64 view of ``span`` values of ``d``'s buffer from the first of :data:`BLOCK_FIELDS`; valid while
+    ``d`` lives (the ``_Batch`` holding the view holds ``d``)."""
     lo = min(getattr(d, k).__array_interface__["data"][0] for k in BLOCK_FIELDS)
     view = np.ctypeslib.as_array((ctypes.c_double * span).from_address(lo))
     view.flags.writeable = False
@@ -177,9 +177,12 @@ class CBackend:
         self.gather = gather
         self.block = block_layout([mujoco.MjData(layout.model)]) if gather == "block" else None
         m = layout.model
-        info = [_static_joint_info(m.jnt_type, m.dof_jntid, m.jnt_bodyid, m.body_parentid, int(m.site_bodyid[s]), d)
-                for s, d in zip(layout.sites, layout.dof_adr)]
-        self._jid, self._hinge, self._moves = (np.stack(x) for x in zip(*info))  # (A, n) each
+        try:  # the Jacobians' joint indices; arms of other joint types are gathered field by field
+            info = [_static_joint_info(m.jnt_type, m.dof_jntid, m.jnt_bodyid, m.body_parentid,
+                                       int(m.site_bodyid[s]), d) for s, d in zip(layout.sites, layout.dof_adr)]
+            self._jid, self._hinge, self._moves = (np.stack(x) for x in zip(*info))  # (A, n) each
+        except ValueError:
+            self.block = None
         self._shared = {}  # B -> _Batch of the env's own model
         self._last = None  # (ModelParams, _Batch) of the last per-env-randomized state
         self._jitted = {}  # control fn -> jitted measurement + control
