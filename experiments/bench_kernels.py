@@ -291,7 +291,8 @@ class use_impl:
 
         import jax
 
-        jax.clear_caches()  # impedax.step's jit would reuse a trace of another impl
+        if self.impl != "current":  # impedax.step's jit would reuse a trace of another impl
+            jax.clear_caches()
         self.saved = (ns.project_damped, ns.project_exact_cholesky, getattr(ctl, "la", None))
         self.sums = {m: importlib.import_module(m).small_sum for m in _SMALL_SUM_USERS}
         if self.impl == "reduce":
@@ -316,9 +317,10 @@ class use_impl:
             ctl.la = la
         for m, fn in self.sums.items():
             importlib.import_module(m).small_sum = fn
-        import jax
+        if self.impl != "current":
+            import jax
 
-        jax.clear_caches()
+            jax.clear_caches()
         return False
 
 

@@ -59,6 +59,18 @@ def _static_joint_info(jnt_type: np.ndarray, dof_jntid: np.ndarray, jnt_bodyid: 
     return jid, types == _HINGE, moves
 
 
+def jacobian_from_axes(axis, anchor, site_pos, hinge, moves):
+    """World-frame site Jacobian rows ``(jacp, jacr)``, (..., n, 3) each, from the joint axes and anchors
+    (..., n, 3) and the site position (..., 3): ``axis x (p - anchor)`` / ``axis`` for a hinge, ``axis`` / 0
+    for a slide, 0 for a joint that does not move the site (``hinge``, ``moves``: (..., n) static masks of
+    :func:`_static_joint_info`); the columns of ``mj_jacSite``, transposed."""
+    hinge = jnp.asarray(hinge)[..., None]
+    moves = jnp.asarray(moves, axis.dtype)[..., None]
+    jacp = jnp.where(hinge, jnp.cross(axis, site_pos[..., None, :] - anchor), axis) * moves
+    jacr = jnp.where(hinge, axis, jnp.zeros_like(axis)) * moves
+    return jacp, jacr
+
+
 # ------------------------------------------------------------------------------------------------- MJX
 
 
@@ -86,12 +98,7 @@ def measure_mjx(mx, dx, arm) -> Measurement:
 
     # geometric Jacobian from the joint axes/anchors (world frame), (n, 3) each
     p = dx.site_xpos[site_id]
-    axis = dx.xaxis[jid]
-    anchor = dx.xanchor[jid]
-    hinge_c = jnp.asarray(hinge)[:, None]
-    moves_c = jnp.asarray(moves, dtype=p.dtype)[:, None]
-    jacp = jnp.where(hinge_c, jnp.cross(axis, p - anchor), axis) * moves_c
-    jacr = jnp.where(hinge_c, axis, jnp.zeros_like(axis)) * moves_c
+    jacp, jacr = jacobian_from_axes(dx.xaxis[jid], dx.xanchor[jid], p, hinge, moves)
 
     # root frame = base body frame
     rot_b = dx.xmat[base]  # columns: base axes in world

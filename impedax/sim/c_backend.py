@@ -30,7 +30,7 @@ import mujoco
 import numpy as np
 
 from impedax import orientation as ori
-from impedax.measure import _static_joint_info
+from impedax.measure import _static_joint_info, jacobian_from_axes
 from impedax.linalg import small_sum
 from impedax.sim.backend import Layout, flange_xfrc
 from impedax.sim.state import PhysicsState
@@ -174,7 +174,6 @@ class CBackend:
         if gather not in ("block", "fields"):
             raise ValueError(f"gather must be 'block' or 'fields', got {gather!r}")
         self.layout = layout
-        self.gather = gather
         self.block = block_layout([mujoco.MjData(layout.model)]) if gather == "block" else None
         m = layout.model
         try:  # the Jacobians' joint indices; arms of other joint types are gathered field by field
@@ -226,7 +225,9 @@ class CBackend:
                           xanchor=(m.njnt, 3), xaxis=(m.njnt, 3), site_xpos=(m.nsite, 3))
             blk = raw.pop("block")
             raw.update({k: blk[:, o:o + n].reshape((-1,) + shapes[k]) for k, (o, n) in offsets.items()})
-            jacp, jacr = self._site_jacobians(raw["xanchor"], raw["xaxis"], raw["site_xpos"][:, sites])
+            jacp, jacr = (jnp.swapaxes(j, -1, -2) for j in jacobian_from_axes(  # (B, A, 3, n) x 2
+                raw["xaxis"][:, self._jid], raw["xanchor"][:, self._jid], raw["site_xpos"][:, sites], self._hinge,
+                self._moves))
         else:
             take = jax.vmap(lambda j, d: j[:, :, d], in_axes=(1, 0), out_axes=1)  # (B, A, 3, nv) -> (B, A, 3, n)
             jacp, jacr = take(raw["jacp"], L.dof_adr), take(raw["jacr"], L.dof_adr)
@@ -240,17 +241,6 @@ class CBackend:
         mass = jax.vmap(lambda d: raw["mass"][:, d[:, None], d[None, :]], out_axes=1)(L.dof_adr)
         return Measurement(q=raw["qpos"][:, L.qpos_adr], dq=raw["qvel"][:, L.dof_adr], position=position,
                            orientation=orientation, jacobian=jac, mass_matrix=mass, bias=raw["qfrc_bias"][:, L.dof_adr])
-
-    def _site_jacobians(self, xanchor, xaxis, site_pos):
-        """World-frame site Jacobians (B, A, 3, n) x 2 of the arms' dofs from the joint anchors and axes (B, njnt,
-        3) and the sites' positions (B, A, 3): ``axis x (p - anchor)`` / ``axis`` for a hinge that moves the
-        site, ``axis`` / 0 for a slide, 0 for a joint off the site's path (``mj_jacSite``'s columns)."""
-        axis, anchor = xaxis[:, self._jid], xanchor[:, self._jid]  # (B, A, n, 3)
-        hinge = jnp.asarray(self._hinge)[..., None]
-        moves = jnp.asarray(self._moves, axis.dtype)[..., None]
-        jacp = jnp.where(hinge, jnp.cross(axis, site_pos[:, :, None, :] - anchor), axis) * moves
-        jacr = jnp.where(hinge, axis, 0.0) * moves
-        return jnp.swapaxes(jacp, -1, -2), jnp.swapaxes(jacr, -1, -2)
 
     def sense(self, batch: _Batch, mass: bool = True):
         """``mj_step1`` of every env; the raw quantities in ``batch.raw`` (also usable
