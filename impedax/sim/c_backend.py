@@ -20,7 +20,6 @@ fields were drawn per env (``ModelParams.randomized``); the ``MjData`` are reuse
 
 from __future__ import annotations
 
-import copy
 import ctypes
 from typing import Optional
 
@@ -30,9 +29,11 @@ import mujoco
 import numpy as np
 
 from impedax import orientation as ori
+from impedax import tree as tree_mod
 from impedax.measure import _static_joint_info, jacobian_from_axes
 from impedax.linalg import small_sum
 from impedax.sim.backend import Layout, flange_xfrc
+from impedax.sim.c_threads import StateBatch, default_threads, env_models
 from impedax.sim.state import PhysicsState
 from impedax.types import Measurement
 
@@ -94,15 +95,7 @@ class _Batch:
 
     def __init__(self, layout: Layout, B: int, mp, block=None):
         base = layout.model
-        self.models = []
-        for b in range(B):
-            if mp.randomized:
-                m = copy.deepcopy(base)
-                m.body_mass[:], m.body_ipos[:], m.body_inertia[:] = mp.body_mass[b], mp.body_ipos[b], mp.body_inertia[b]
-                m.dof_damping[:], m.dof_frictionloss[:] = mp.dof_damping[b], mp.dof_frictionloss[b]
-                self.models.append(m)
-            else:
-                self.models.append(base)
+        self.models = env_models(base, B, mp)
         self.datas = [mujoco.MjData(m) for m in self.models]
         self.sites = [int(s) for s in layout.sites]
         self.table = set(int(g) for g in layout.table_geoms)
@@ -146,18 +139,38 @@ class _Batch:
                             qacc_warmstart=np.stack([d.qacc_warmstart for d in ds]), time=np.array([d.time for d in ds]))
 
 
-def _reads_mass(fn, batch: _Batch, inputs) -> bool:
+def _reads_mass(fn, state, mass, inputs) -> bool:
     """Whether the jitted ``fn(state, mass, inputs)`` depends on ``mass``: dead-code elimination of the
-    jaxpr it is traced to (``fn.trace``: the trace its first call reuses); True when that cannot be decided.
-    Where it does not, the C loop skips ``mj_fullM``."""
+    jaxpr it is traced to (``fn.trace``: the trace its first call reuses; arrays or shape structs); True when
+    that cannot be decided. Where it does not, the C loop skips ``mj_fullM`` (or the tree's CRBA)."""
     try:
         from jax._src.interpreters import partial_eval as pe
 
-        jaxpr = fn.trace(batch.state, batch.mass, inputs).jaxpr.jaxpr
+        jaxpr = fn.trace(state, mass, inputs).jaxpr.jaxpr
         _, used = pe.dce_jaxpr(jaxpr, [True] * len(jaxpr.outvars))
-        return bool(used[len(batch.state)])  # the flat arguments: the state's leaves, then mass
+        return bool(used[len(jax.tree_util.tree_leaves(state))])  # the flat arguments: state's leaves, then mass
     except Exception:  # noqa: BLE001 (internal API: keep the mass matrix)
         return True
+
+
+#: jitted :func:`impedax.tree.fields` per (model content, randomized, mass, dtype): shared by every backend of
+#: the same model in the process (one compile per model and batch shape, not one per control function)
+_TREE_CALLS: dict = {}
+
+
+def _tree_call(tree, key, randomized: bool, mass: bool):
+    dtype = jnp.result_type(float)
+    k = (key, randomized, mass, np.dtype(dtype).name)
+    fn = _TREE_CALLS.get(k)
+    if fn is None:
+        def fields(qpos, qvel, inertial):
+            qpos, qvel = jnp.asarray(qpos, dtype), jnp.asarray(qvel, dtype)
+            out = tree_mod.fields(tree, qpos, qvel, inertial if randomized else None, bias=True, mass=mass)
+            mass_matrix = out.pop("mass", None)
+            return dict(out, qpos=qpos, qvel=qvel), mass_matrix
+
+        fn = _TREE_CALLS[k] = jax.jit(fields)
+    return fn
 
 
 class CBackend:
@@ -166,24 +179,44 @@ class CBackend:
     name = "mujoco"
     traceable = False
 
-    def __init__(self, layout: Layout, gather: str = "block"):
-        """``gather``: how the raw kinematics leave each ``MjData`` per step: ``"block"`` (default) one copy of
-        the contiguous span of MuJoCo's buffer that holds qpos, qvel and the body, joint and site frames
-        (where every env's buffer has the same layout: checked), the site Jacobians formed from the joint
-        axes and anchors in the jitted call; ``"fields"``: one copy per field and ``mj_jacSite`` per arm."""
-        if gather not in ("block", "fields"):
-            raise ValueError(f"gather must be 'block' or 'fields', got {gather!r}")
+    def __init__(self, layout: Layout, gather: str = "block", threads: Optional[int] = None):
+        """``gather``: what leaves MuJoCo per step and how the physics is stepped.
+
+        ``"state"``: only qpos/qvel; the batch is stepped by ``mujoco.rollout``'s thread pool
+        (``threads``: default every CPU this process may use, at most B) and the frames, bias forces and (where
+        the control function reads it) the mass matrix are computed from qpos/qvel in the jitted call
+        (:mod:`impedax.tree`; :mod:`impedax.sim.c_threads`). Used where the model's joints are hinges and
+        slides and the scene has no table (the contact-force readout needs each env's ``MjData``); elsewhere
+        ``"block"``. ``"block"`` (default): per env in Python, ``mj_step1``, one copy of the contiguous span of MuJoCo's
+        buffer that holds qpos, qvel and the body, joint and site frames (where every env's buffer has the same
+        layout: checked), the site Jacobians formed from the joint axes and anchors in the jitted call, then
+        ``mj_step2``. ``"fields"``: like ``"block"`` with one copy per field and ``mj_jacSite`` per arm."""
+        if gather not in ("state", "block", "fields"):
+            raise ValueError(f"gather must be 'state', 'block' or 'fields', got {gather!r}")
+        if threads is not None and (not isinstance(threads, (int, np.integer)) or threads < 1):
+            raise ValueError(f"threads must be a positive integer or None, got {threads!r}")
         self.layout = layout
-        self.block = block_layout([mujoco.MjData(layout.model)]) if gather == "block" else None
         m = layout.model
+        self.tree = None
+        if gather == "state" and not len(layout.table_geoms):
+            try:
+                self.tree = tree_mod.from_mjmodel(m)
+                self._tree_key = tree_mod.fingerprint(self.tree)
+            except ValueError:
+                pass
+        self.gather = "state" if self.tree is not None else ("fields" if gather == "fields" else "block")
+        self.threads = threads
+        self.block = block_layout([mujoco.MjData(m)]) if self.gather != "fields" else None
         try:  # the Jacobians' joint indices; arms of other joint types are gathered field by field
             info = [_static_joint_info(m.jnt_type, m.dof_jntid, m.jnt_bodyid, m.body_parentid,
                                        int(m.site_bodyid[s]), d) for s, d in zip(layout.sites, layout.dof_adr)]
             self._jid, self._hinge, self._moves = (np.stack(x) for x in zip(*info))  # (A, n) each
         except ValueError:
             self.block = None
-        self._shared = {}  # B -> _Batch of the env's own model
-        self._last = None  # (ModelParams, _Batch) of the last per-env-randomized state
+            if self.gather == "block":
+                self.gather = "fields"
+        self._shared = {}  # B -> _Batch (or StateBatch) of the env's own model
+        self._last = None  # (ModelParams, batch) of the last per-env-randomized state
         self._jitted = {}  # control fn -> jitted measurement + control
         self._live = False
 
@@ -200,14 +233,21 @@ class CBackend:
     def place(self, state):
         return state
 
-    def batch(self, B: int, model) -> _Batch:
-        """The ``_Batch`` of ``B`` envs with model fields ``model`` (reused while the same ones come back)."""
+    def batch(self, B: int, model):
+        """The batch of ``B`` envs with model fields ``model`` (reused while the same ones come back): a
+        :class:`~impedax.sim.c_threads.StateBatch` (``gather="state"``) or a ``_Batch`` of ``MjData``."""
+        def make():
+            if self.gather == "state":
+                threads = self.threads if self.threads is not None else default_threads(B)
+                return StateBatch(self.layout.model, B, model, self.layout.substeps, min(threads, B))
+            return _Batch(self.layout, B, model, self.block)
+
         if not model.randomized:
             if B not in self._shared:
-                self._shared[B] = _Batch(self.layout, B, model, self.block)
+                self._shared[B] = make()
             return self._shared[B]
         if self._last is None or self._last[0] is not model:
-            self._last = (model, _Batch(self.layout, B, model, self.block))
+            self._last = (model, make())
         return self._last[1]
 
     # ------------------------------------------------------------------------------------ one period
@@ -225,6 +265,7 @@ class CBackend:
                           xanchor=(m.njnt, 3), xaxis=(m.njnt, 3), site_xpos=(m.nsite, 3))
             blk = raw.pop("block")
             raw.update({k: blk[:, o:o + n].reshape((-1,) + shapes[k]) for k, (o, n) in offsets.items()})
+        if "xaxis" in raw:  # block or state gather: the site Jacobians from the joint axes and anchors
             jacp, jacr = (jnp.swapaxes(j, -1, -2) for j in jacobian_from_axes(  # (B, A, 3, n) x 2
                 raw["xaxis"][:, self._jid], raw["xanchor"][:, self._jid], raw["site_xpos"][:, sites], self._hinge,
                 self._moves))
@@ -280,10 +321,61 @@ class CBackend:
         got = self._jitted.get(control)
         if got is None:
             fn = jax.jit(lambda state, mass, inputs: control(self.measure(dict(state, mass=mass)), inputs))
-            got = self._jitted[control] = (fn, _reads_mass(fn, batch, inputs))
+            got = self._jitted[control] = (fn, _reads_mass(fn, batch.state, batch.mass, inputs))
         return got
 
+    def _state_call(self, control, qpos, qvel, inertial, inputs):
+        """For ``gather="state"``: ``(jitted tree fields, jitted (fields, mass, inputs) -> (tau, flange
+        xfrc_applied rows (B, A, 6), inputs, out))``. The fields (:func:`impedax.tree.fields`: frames, bias, and
+        the mass matrix only where the control function reads it) are one jitted call shared by every control
+        function of the model; the second is the measurement and the control function."""
+        randomized = inertial is not None
+        key = (control, "state", randomized)
+        got = self._jitted.get(key)
+        if got is None:
+            L = self.layout
+
+            def call(state, mass, inputs):
+                if mass is None:  # not read by the control function (decided below): a placeholder
+                    nv = L.model.nv
+                    mass = jnp.zeros(state["qvel"].shape[:-1] + (nv, nv), state["qvel"].dtype)
+                raw = dict(state, mass=mass)
+                tau, wrench, inputs, out = control(self.measure(raw), inputs)
+                xfrc = jax.vmap(lambda w, sp, cp, r: flange_xfrc(jnp, w, sp, cp, r))(
+                    jnp.asarray(wrench, raw["xpos"].dtype), raw["site_xpos"][:, L.sites],
+                    raw["xipos"][:, L.flange_bodies], raw["xmat"][:, L.bases].reshape(-1, L.n_arms, 3, 3))
+                return tau, xfrc, inputs, out
+
+            fn = jax.jit(call)
+            state, mass = jax.eval_shape(_tree_call(self.tree, self._tree_key, randomized, True), qpos, qvel, inertial)
+            reads = _reads_mass(fn, state, mass, inputs)
+            got = self._jitted[key] = (_tree_call(self.tree, self._tree_key, randomized, reads), fn)
+        return got
+
+    def _step_state(self, physics, model, control, inputs):
+        """One control period of ``gather="state"``: two jitted calls, one ``mujoco.rollout`` of every env."""
+        L = self.layout
+        B = int(np.shape(model.body_mass)[0])
+        batch = self.batch(B, model)
+        if isinstance(physics, Live):
+            if physics.batch is not batch or physics.version != batch.version:
+                raise ValueError("a loop's intermediate state was reused after the loop moved on")
+        else:
+            batch.load(physics)
+        inertial = (model.body_mass, model.body_ipos, model.body_inertia) if model.randomized else None
+        qpos, qvel = batch.view("qpos"), batch.view("qvel")
+        fields, fn = self._state_call(control, qpos, qvel, inertial, inputs)
+        state, mass = fields(qpos, qvel, inertial)
+        tau, xfrc, inputs, out = fn(state, mass, inputs)
+        batch.set_control(L.actuators.ravel(), np.asarray(tau, float).reshape(B, -1), L.flange_bodies,
+                          np.asarray(xfrc, float))
+        batch.step()
+        physics = Live(batch, batch.version) if self._live else batch.read()
+        return physics, np.zeros((B, L.n_arms), np.dtype(jnp.result_type(float))), inputs, out
+
     def step(self, physics, model, control, inputs):
+        if self.gather == "state":
+            return self._step_state(physics, model, control, inputs)
         L = self.layout
         B, A = int(np.shape(model.body_mass)[0]), L.n_arms
         batch = self.batch(B, model)
@@ -330,6 +422,8 @@ class CBackend:
         batch = physics.batch if isinstance(physics, Live) else None
         if batch is None:
             raise ValueError("contact_force of the C backend reads a loop's live MjData")
+        if isinstance(batch, StateBatch):  # no table in the scene (else the MjData path is used)
+            return np.zeros((len(batch.models), self.layout.n_arms))
         return np.stack([self._contact_force_one(batch, m, d) for m, d in zip(batch.models, batch.datas)])
 
     def _contact_force_one(self, batch, m, d):
