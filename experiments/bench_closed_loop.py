@@ -18,11 +18,14 @@ control period (``physics_substeps`` physics steps; 1 for the embedded models at
 MuJoCo C (``--c``, batches ``--c-batches``, CPU): ``physics`` (``mj_step1``, ``ctrl = qfrc_bias``,
 ``mj_step2`` per env), ``physics+gather`` (the same with the C backend's per-env gathering of the raw
 kinematics, ``CBackend.sense``, but no controller call: the per-env Python cost) vs ``impedax``
-(``impedax.sim.rollout`` on the C backend, its default gather: one copy per env of the span of MuJoCo's buffer
+(``impedax.sim.rollout`` on the C backend's per-env MjData loop, ``gather="block"``: one copy per env of the span of MuJoCo's buffer
 that holds qpos, qvel and the frames, the Jacobians formed in the jitted call), ``impedax-fields`` (the same
 with ``CBackend(gather="fields")``: one copy per field and ``mj_jacSite``; both: per env ``mj_step1``, ``mj_fullM``
 only where the control function reads the mass matrix, then one jitted batched measurement + controller call
-per control step), and ``impedax-packed``: an independent loop with the controller as one AOT-compiled batched
+per control step), ``impedax-state`` (``CBackend(gather="state")``: no per-env Python; the batch stepped by
+``mujoco.rollout``'s thread pool, one call per control period, the measurement from qpos/qvel by
+``impedax.tree`` in JAX), ``physics-threads`` (the physics alone on those threads, constant gravity torques;
+``ratio_vs_physics_threads`` is each row over it), and ``impedax-packed``: an independent loop with the controller as one AOT-compiled batched
 executable over packed arrays (``impedax.realtime``'s layouts; a cross-check of the same closed loop, see
 ``_packed_c_loop``).
 
@@ -150,8 +153,10 @@ def c_rows(a):
 
     import impedax.sim as sim
     from impedax.sim.c_backend import CBackend
+    from impedax.sim.c_threads import StateBatch, default_threads
 
     env = _env(a.robot, "mujoco", a.iterations, a.ls_iterations, a.no_limits)
+    env.engine = CBackend(env.layout, gather="block")  # "impedax": the per-env MjData loop at every batch size
     m = env.model
     arm = env.arms[0]
     act, dofs, sub = np.asarray(arm.actuator_ids), np.asarray(arm.dof_adr), env.physics_substeps
@@ -189,7 +194,22 @@ def c_rows(a):
 
         env_fields = _env(a.robot, "mujoco", a.iterations, a.ls_iterations, a.no_limits)
         env_fields.engine = CBackend(env_fields.layout, gather="fields")
-        variants = {"physics": physics, "physics+gather": physics_gather,
+        env_state = _env(a.robot, "mujoco", a.iterations, a.ls_iterations, a.no_limits)
+        env_state.engine = CBackend(env_state.layout, gather="state")  # at every batch size (the default: >= 128)
+        steps = StateBatch(m, B, state.model, sub, default_threads(B))
+
+        def physics_threads():  # the physics alone on mujoco.rollout's threads (the state gather's stepping)
+            steps.load(state.physics)
+            d0 = mujoco.MjData(m)
+            d0.qpos[:] = state.physics.qpos[0]
+            mujoco.mj_forward(m, d0)
+            steps.set_control(act, np.broadcast_to(d0.qfrc_bias[dofs], (B, len(dofs))))  # gravity torques, held
+            for _ in range(n_steps):
+                steps.step()
+
+        variants = {"physics": physics, "physics-threads": physics_threads, "physics+gather": physics_gather,
+                    "impedax-state": lambda: sim.rollout(env_state, state, n_steps=n_steps, record=(),
+                                                         metrics=False)[0].time,
                     "impedax": lambda: sim.rollout(env, state, n_steps=n_steps, record=(), metrics=False)[0].time,
                     "impedax-fields": lambda: sim.rollout(env_fields, state, n_steps=n_steps, record=(),
                                                           metrics=False)[0].time,
@@ -203,10 +223,11 @@ def c_rows(a):
         variants["impedax-packed"]()
         res["impedax-packed"]["max_abs_qpos_diff_vs_impedax"] = float(np.max(np.abs(
             np.asarray(fin.physics.qpos) - np.stack([d.qpos for d in datas]))))
-        base = res["physics"]["env_steps_per_s"]
+        base, threaded = res["physics"]["env_steps_per_s"], res["physics-threads"]["env_steps_per_s"]
         for name, r in res.items():
             row = dict(backend="mujoco-c", variant=name, batch=B, steps=n_steps, **r,
-                       ratio_vs_physics=r["env_steps_per_s"] / base)
+                       ratio_vs_physics=r["env_steps_per_s"] / base,
+                       ratio_vs_physics_threads=r["env_steps_per_s"] / threaded)
             rows.append(row)
             print(bc.table([row], list(row)), flush=True)
     return rows

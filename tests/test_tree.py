@@ -94,9 +94,24 @@ def test_c_backend_state_stepping_matches_mjdata_loop():
         assert state.model.randomized == randomization.draws_model
         _, tr, _ = rollout(env, state, n_steps=100, record=("tau", "q", "position"))
         ref = Env(robot, task=task, randomization=randomization)
-        assert ref.engine.gather == "block"
+        ref.engine = CBackend(ref.layout, gather="block")
         _, tr_ref, _ = rollout(ref, state, n_steps=100, record=("tau", "q", "position"))
         assert np.abs(tr["q"][-1] - tr["q"][0]).max() > 0.01  # it moved
         np.testing.assert_allclose(tr["q"], tr_ref["q"], rtol=0, atol=1e-9)
         np.testing.assert_allclose(tr["tau"], tr_ref["tau"], rtol=0, atol=1e-6)
         np.testing.assert_allclose(tr["position"], tr_ref["position"], rtol=0, atol=1e-9)
+
+
+def test_c_backend_auto_gather_picks_threads_for_large_batches():
+    from impedax.sim import Env
+    from impedax.sim.c_backend import STATE_MIN_BATCH, _Batch
+    from impedax.sim.c_threads import StateBatch
+
+    env = Env(load("panda"))
+    model = env.reset(jax.random.PRNGKey(0), 1).model
+    big = env.reset(jax.random.PRNGKey(0), STATE_MIN_BATCH).model
+    assert env.engine.gather == "auto" and not env.engine.steps_state(1)
+    assert isinstance(env.engine.batch(1, model), _Batch)
+    assert isinstance(env.engine.batch(STATE_MIN_BATCH, big), StateBatch)
+    table = Env(load("panda", scene="table"))  # the contact readout needs MjData: never threaded
+    assert table.engine.tree is None and not table.engine.steps_state(STATE_MIN_BATCH)

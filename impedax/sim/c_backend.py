@@ -1,4 +1,10 @@
-"""The MuJoCo C backend: one ``MjData`` per env on the host, one jitted measurement + control call per step.
+"""The MuJoCo C backend: MuJoCo's C engine on the host, one batched jitted measurement + control per step.
+
+Two ways to step a batch (``CBackend(gather=...)``; the default picks by batch size, :data:`STATE_MIN_BATCH`):
+large batches of arms of hinges and slides without a table are threaded (``"state"``: every env's physics a
+MuJoCo state vector, stepped by ``mujoco.rollout``'s C++ thread pool, no per-env Python; the measurement
+from qpos/qvel in JAX, :mod:`impedax.tree`; :mod:`impedax.sim.c_threads`); the rest loop over one ``MjData``
+per env in Python, as follows.
 
 ``SimState.physics`` is a :class:`~impedax.sim.state.PhysicsState` (numpy, B leading). One control period:
 ``mj_step1`` of every env (position/velocity stages), their raw kinematics copied into (B, ...) buffers
@@ -173,38 +179,46 @@ def _tree_call(tree, key, randomized: bool, mass: bool):
     return fn
 
 
+#: the smallest batch that ``gather="auto"`` steps with ``mujoco.rollout`` (development CPU, 2 cores, panda Hold:
+#: 62 vs 62 us per env-step at 64 envs, 23 vs 38 at 256, 20 vs 35 at 1024; experiments/PERFORMANCE.md)
+STATE_MIN_BATCH = 128
+
+
 class CBackend:
     """MuJoCo's C engine on the host (not differentiable); see the module docstring."""
 
     name = "mujoco"
     traceable = False
 
-    def __init__(self, layout: Layout, gather: str = "block", threads: Optional[int] = None):
+    def __init__(self, layout: Layout, gather: str = "auto", threads: Optional[int] = None):
         """``gather``: what leaves MuJoCo per step and how the physics is stepped.
 
-        ``"state"``: only qpos/qvel; the batch is stepped by ``mujoco.rollout``'s thread pool
-        (``threads``: default every CPU this process may use, at most B) and the frames, bias forces and (where
-        the control function reads it) the mass matrix are computed from qpos/qvel in the jitted call
-        (:mod:`impedax.tree`; :mod:`impedax.sim.c_threads`). Used where the model's joints are hinges and
-        slides and the scene has no table (the contact-force readout needs each env's ``MjData``); elsewhere
-        ``"block"``. ``"block"`` (default): per env in Python, ``mj_step1``, one copy of the contiguous span of MuJoCo's
-        buffer that holds qpos, qvel and the body, joint and site frames (where every env's buffer has the same
-        layout: checked), the site Jacobians formed from the joint axes and anchors in the jitted call, then
-        ``mj_step2``. ``"fields"``: like ``"block"`` with one copy per field and ``mj_jacSite`` per arm."""
-        if gather not in ("state", "block", "fields"):
-            raise ValueError(f"gather must be 'state', 'block' or 'fields', got {gather!r}")
+        ``"state"``: only qpos/qvel; the batch is stepped by ``mujoco.rollout``'s thread pool (``threads``:
+        default every CPU this process may use, at most B) and the frames, bias forces and (where the control
+        function reads it) the mass matrix are computed from qpos/qvel in JAX (:mod:`impedax.tree`;
+        :mod:`impedax.sim.c_threads`). Possible where the model's joints are hinges and slides and the scene
+        has no table (the contact-force readout needs each env's ``MjData``); elsewhere ``"block"`` is used.
+        ``"block"``: per env in Python, ``mj_step1``, one copy of the contiguous span of MuJoCo's buffer that
+        holds qpos, qvel and the body, joint and site frames (where every env's buffer has the same layout:
+        checked), the site Jacobians formed from the joint axes and anchors in the jitted call, then
+        ``mj_step2``. ``"fields"``: like ``"block"`` with one copy per field and ``mj_jacSite`` per arm.
+        ``"auto"`` (default): ``"state"`` for batches of at least :data:`STATE_MIN_BATCH` envs where possible
+        (faster there: no per-env Python, but two jitted calls and one more compile, of the tree, per model and
+        batch size), ``"block"`` below. All give the same closed loop (tests/test_tree.py)."""
+        if gather not in ("auto", "state", "block", "fields"):
+            raise ValueError(f"gather must be 'auto', 'state', 'block' or 'fields', got {gather!r}")
         if threads is not None and (not isinstance(threads, (int, np.integer)) or threads < 1):
             raise ValueError(f"threads must be a positive integer or None, got {threads!r}")
         self.layout = layout
         m = layout.model
         self.tree = None
-        if gather == "state" and not len(layout.table_geoms):
+        if gather in ("auto", "state") and not len(layout.table_geoms):
             try:
                 self.tree = tree_mod.from_mjmodel(m)
                 self._tree_key = tree_mod.fingerprint(self.tree)
             except ValueError:
                 pass
-        self.gather = "state" if self.tree is not None else ("fields" if gather == "fields" else "block")
+        self.gather = gather if self.tree is not None or gather in ("block", "fields") else "block"
         self.threads = threads
         self.block = block_layout([mujoco.MjData(m)]) if self.gather != "fields" else None
         try:  # the Jacobians' joint indices; arms of other joint types are gathered field by field
@@ -237,7 +251,7 @@ class CBackend:
         """The batch of ``B`` envs with model fields ``model`` (reused while the same ones come back): a
         :class:`~impedax.sim.c_threads.StateBatch` (``gather="state"``) or a ``_Batch`` of ``MjData``."""
         def make():
-            if self.gather == "state":
+            if self.steps_state(B):
                 threads = self.threads if self.threads is not None else default_threads(B)
                 return StateBatch(self.layout.model, B, model, self.layout.substeps, min(threads, B))
             return _Batch(self.layout, B, model, self.block)
@@ -373,8 +387,12 @@ class CBackend:
         physics = Live(batch, batch.version) if self._live else batch.read()
         return physics, np.zeros((B, L.n_arms), np.dtype(jnp.result_type(float))), inputs, out
 
+    def steps_state(self, B: int) -> bool:
+        """Whether a batch of ``B`` envs is stepped by ``mujoco.rollout`` with the tree's measurements."""
+        return self.tree is not None and (self.gather == "state" or (self.gather == "auto" and B >= STATE_MIN_BATCH))
+
     def step(self, physics, model, control, inputs):
-        if self.gather == "state":
+        if self.steps_state(int(np.shape(model.body_mass)[0])):
             return self._step_state(physics, model, control, inputs)
         L = self.layout
         B, A = int(np.shape(model.body_mass)[0]), L.n_arms
