@@ -366,16 +366,22 @@ class CBackend:
             got = self._jitted[key] = (_tree_call(self.tree, self._tree_key, randomized, reads), fn)
         return got
 
-    def _step_state(self, physics, model, control, inputs):
-        """One control period of ``gather="state"``: two jitted calls, one ``mujoco.rollout`` of every env."""
-        L = self.layout
-        B = int(np.shape(model.body_mass)[0])
+    def _resume(self, physics, B: int, model):
+        """The batch that steps ``physics`` (a loop's :class:`Live` token, checked to be current, or a
+        :class:`PhysicsState` loaded into it)."""
         batch = self.batch(B, model)
         if isinstance(physics, Live):
             if physics.batch is not batch or physics.version != batch.version:
                 raise ValueError("a loop's intermediate state was reused after the loop moved on")
         else:
             batch.load(physics)
+        return batch
+
+    def _step_state(self, physics, model, control, inputs):
+        """One control period of ``gather="state"``: two jitted calls, one ``mujoco.rollout`` of every env."""
+        L = self.layout
+        B = int(np.shape(model.body_mass)[0])
+        batch = self._resume(physics, B, model)
         inertial = (model.body_mass, model.body_ipos, model.body_inertia) if model.randomized else None
         qpos, qvel = batch.view("qpos"), batch.view("qvel")
         fields, fn = self._state_call(control, qpos, qvel, inertial, inputs)
@@ -396,12 +402,7 @@ class CBackend:
             return self._step_state(physics, model, control, inputs)
         L = self.layout
         B, A = int(np.shape(model.body_mass)[0]), L.n_arms
-        batch = self.batch(B, model)
-        if isinstance(physics, Live):
-            if physics.batch is not batch or physics.version != batch.version:
-                raise ValueError("a loop's intermediate state was reused after the loop moved on")
-        else:
-            batch.load(physics)
+        batch = self._resume(physics, B, model)
         fn, mass = self._control_call(control, batch, inputs)
         self.sense(batch, mass)
         tau, wrench, inputs, out = fn(batch.state, batch.mass, inputs)
