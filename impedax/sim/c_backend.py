@@ -179,9 +179,10 @@ def _tree_call(tree, key, randomized: bool, mass: bool):
     return fn
 
 
-#: the smallest batch that ``gather="auto"`` steps with ``mujoco.rollout`` (development CPU, 2 cores, panda Hold:
-#: 62 vs 62 us per env-step at 64 envs, 23 vs 38 at 256, 20 vs 35 at 1024; experiments/PERFORMANCE.md)
-STATE_MIN_BATCH = 128
+#: the smallest batch that ``gather="auto"`` steps with ``mujoco.rollout`` (development CPU, 2 cores, panda Hold,
+#: env-steps/s of the threaded vs the MjData loop: 0.66-0.82x at 64 envs, 1.05-1.65x at 256, 1.75x at 1024;
+#: results/cpu/closed_loop_s9*, experiments/PERFORMANCE.md, session 9)
+STATE_MIN_BATCH = 256
 
 
 class CBackend:
