@@ -54,15 +54,17 @@ SCRIPT = textwrap.dedent(r"""
         time: jnp.ndarray
         x: jnp.ndarray
         y: jnp.ndarray
+    def fit_loss(th, st):
+        vec = jnp.concatenate([jnp.ravel(v) for v in jax.tree_util.tree_leaves(th)])
+        return jnp.mean((st.x @ vec - st.y) ** 2), {}
+    fit_vg = jax.jit(jax.value_and_grad(fit_loss, has_aux=True))  # one compile per input sharding, not per call
     class Fit:  # least squares over the batch, duck-typed like tuning.Objective
         def __init__(self):
             self.space, self.n_steps, self.compile_s = tuning.Space(jnp.zeros(3, jnp.float32), tuning.Free()), 1, {}
         def compile(self, state, methods):
             return self.compile_s
         def value_and_grad(self, theta, st):
-            vec = lambda th: jnp.concatenate([jnp.ravel(v) for v in jax.tree_util.tree_leaves(th)])
-            f = lambda th: (jnp.mean((st.x @ vec(th) - st.y) ** 2), {})
-            return jax.jit(jax.value_and_grad(f, has_aux=True))(theta)
+            return fit_vg(theta, st)
     xb = jnp.asarray(rng.normal(size=(64, 3)), jnp.float32)
     batch = Batch(jnp.zeros(64, jnp.float32), xb, xb @ jnp.asarray([1.0, -2.0, 0.5], jnp.float32))
     r1 = tuning.tune(Fit(), batch, optax.adam(0.1), n_iters=20, progress=False)
