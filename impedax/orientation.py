@@ -28,26 +28,28 @@ def conjugate(q):
     return q * jnp.array([1.0, -1.0, -1.0, -1.0], dtype=q.dtype)
 
 
-def _multiply(a, b, xp):
-    """Hamilton product in the array module ``xp`` (``jnp`` or ``np``: the same operations, no tracing for NumPy)."""
-    aw, ax, ay, az = xp.moveaxis(a, -1, 0)
-    bw, bx, by, bz = xp.moveaxis(b, -1, 0)
+def _multiply(a, b, xp, axis: int = -1):
+    """Hamilton product in the array module ``xp`` (``jnp`` or ``np``: the same operations, no tracing for NumPy);
+    ``axis``: the components' axis (``impedax.tree`` keeps them before a trailing batch axis)."""
+    aw, ax, ay, az = xp.moveaxis(a, axis, 0)
+    bw, bx, by, bz = xp.moveaxis(b, axis, 0)
     return xp.stack([
         aw * bw - ax * bx - ay * by - az * bz,
         aw * bx + ax * bw + ay * bz - az * by,
         aw * by - ax * bz + ay * bw + az * bx,
         aw * bz + ax * by - ay * bx + az * bw,
-    ], axis=-1)
+    ], axis=axis)
 
 
-def _unit_to_matrix(q, xp):
-    """Rotation matrix (..., 3, 3) of unit quaternions in the array module ``xp`` (``jnp`` or ``np``)."""
-    w, x, y, z = xp.moveaxis(q, -1, 0)
+def _unit_to_matrix(q, xp, axis: int = -1):
+    """Rotation matrix (..., 3, 3) of unit quaternions in the array module ``xp`` (``jnp`` or ``np``); with the
+    components on ``axis`` < -1, the matrix's two axes take the place of that one (``(..., 4, N) -> (..., 3, 3, N)``)."""
+    w, x, y, z = xp.moveaxis(q, axis, 0)
     return xp.stack([
-        xp.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
-        xp.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
-        xp.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
-    ], -2)
+        xp.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], axis),
+        xp.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], axis),
+        xp.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], axis),
+    ], axis - 1)
 
 
 def multiply(a, b):

@@ -25,7 +25,6 @@ frame about the world origin (angular part first): no per-body coordinate transf
 from __future__ import annotations
 
 import dataclasses
-from typing import Optional
 
 import jax
 import jax.numpy as jnp
@@ -184,19 +183,12 @@ def _times_const(q, c):
 
 def _qmul(a, b):
     """Hamilton product of (..., 4, N) quaternions."""
-    aw, ax, ay, az = (a[..., k, :] for k in range(4))
-    bw, bx, by, bz = (b[..., k, :] for k in range(4))
-    return jnp.stack([aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
-                      aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw], axis=-2)
+    return ori._multiply(a, b, jnp, axis=-2)
 
 
 def _to_matrix(q):
     """(..., 3, 3, N) rotation matrices of unit (..., 4, N) quaternions."""
-    w, x, y, z = (q[..., k, :] for k in range(4))
-    rows = [[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]]
-    return jnp.stack([jnp.stack(r, axis=-2) for r in rows], axis=-3)
+    return ori._unit_to_matrix(q, jnp, axis=-2)
 
 
 # ------------------------------------------------------------------------------------------- computation

@@ -33,7 +33,7 @@ SYNTHETIC = """<mujoco><option gravity="0.3 -1 -9"/><worldbody>
 
 MODELS = {"iiwa14": lambda: load("iiwa14").model, "panda-pair": lambda: load("panda", scene="pair").model,
           "synthetic": lambda: mujoco.MjModel.from_xml_string(SYNTHETIC)}
-KINEMATICS = ("xpos", "xquat", "xmat", "xanchor", "xaxis", "site_xpos", "xipos")
+KINEMATICS = tree.KINEMATIC_FIELDS
 
 
 @pytest.mark.parametrize("name", list(MODELS))
