@@ -32,7 +32,7 @@ import mujoco
 import numpy as np
 
 from impedax import orientation as ori
-from impedax.linalg import small_sum
+from impedax.linalg import materialize, small_sum
 
 _HINGE = int(mujoco.mjtJoint.mjJNT_HINGE)
 _SLIDE = int(mujoco.mjtJoint.mjJNT_SLIDE)
@@ -136,11 +136,9 @@ def _dot(a, b):
     return small_sum(a * b, -2)
 
 
-def _keep(*xs):
-    """Materialise ``xs`` (an optimisation barrier): XLA would otherwise fuse their whole computation into every
-    consumer, recomputing the tree's chains many times over."""
-    out = jax.lax.optimization_barrier(xs)
-    return out[0] if len(xs) == 1 else out
+#: materialise values (:func:`impedax.linalg.materialize`): XLA would otherwise fuse their whole computation into
+#: every consumer, recomputing the tree's chains many times over
+_keep = materialize
 
 
 def _right_matrix(c) -> np.ndarray:

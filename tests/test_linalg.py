@@ -108,3 +108,35 @@ def test_cholesky_solve_derivatives():
     _, dx = jax.jvp(la.cholesky_solve, (a, b), (d_lower, jnp.zeros(6)))
     sym = d_lower + jnp.tril(d_lower, -1).T
     np.testing.assert_allclose(dx, -np.linalg.solve(a, sym @ np.linalg.solve(a, b)), rtol=1e-10, atol=1e-10)
+
+
+def test_materialize_keeps_values_and_derivatives():
+    x = jnp.linspace(-1.0, 1.0, 12).reshape(3, 4)
+
+    def chain(hold):
+        def f(x):  # one sin, consumed by a chain whose steps are each read twice
+            s = hold(jnp.sin(x))
+            y = s
+            for _ in range(6):
+                y = hold(y * s + jnp.cos(y[..., :1]) * y)
+            return y
+        return f
+
+    held, plain = chain(la.materialize), chain(lambda v: v)
+    np.testing.assert_array_equal(jax.jit(held)(x), jax.jit(plain)(x))
+    loss = lambda f: lambda x: jnp.sum(f(x) ** 2)  # noqa: E731
+    np.testing.assert_allclose(jax.grad(loss(held))(x), jax.grad(loss(plain))(x), rtol=1e-12)
+    np.testing.assert_allclose(jax.jvp(held, (x,), (x,))[1], jax.jvp(plain, (x,), (x,))[1], rtol=1e-12)
+    xb = jnp.stack([x, 2 * x])
+    np.testing.assert_allclose(jax.vmap(held)(xb), jax.vmap(plain)(xb), rtol=1e-12)
+    np.testing.assert_allclose(jax.vmap(jax.grad(loss(held)))(xb), jax.vmap(jax.grad(loss(plain)))(xb), rtol=1e-12)
+    # NaN passes through unchanged (the conditional's predicate is false for NaN: the other branch, same values)
+    assert np.isnan(la.materialize(jnp.array([np.nan, 1.0]))[0])
+    a, b = la.materialize(jnp.ones(2), jnp.zeros(3))
+    assert a.shape == (2,) and b.shape == (3,)
+    # on the CPU: one conditional per call, under vmap too (not a select per element); tests/test_tree.py counts
+    # the duplicated kernels it removes from the tree's program
+    conditionals = lambda f, *a: jax.jit(f).lower(*a).compile().as_text().count(" conditional(")  # noqa: E731
+    assert conditionals(held, x) == 7 and conditionals(jax.vmap(held), xb) == 7 and conditionals(plain, x) == 0
+    with pytest.raises(ValueError, match="elsewhere"):
+        la.materialize(x, elsewhere="gpu")

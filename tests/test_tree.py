@@ -115,3 +115,15 @@ def test_c_backend_auto_gather_picks_threads_for_large_batches():
     assert isinstance(env.engine.batch(STATE_MIN_BATCH, big), StateBatch)
     table = Env(load("panda", scene="table"))  # the contact readout needs MjData: never threaded
     assert table.engine.tree is None and not table.engine.steps_state(STATE_MIN_BATCH)
+
+
+def test_tree_program_computes_each_joint_sine_once():
+    """The tree's chains are materialised (impedax.linalg.materialize): in its optimised CPU program the joint
+    angles' sin/cos are evaluated in ~1 kernel, not fused into every consumer (27 kernels with
+    jax.lax.optimization_barrier, which XLA's CPU pipeline removes before fusion; ~2x the program's time)."""
+    import jax.numpy as jnp
+
+    t = tree.from_mjmodel(load("panda").model)
+    q = jnp.zeros((64, t.qpos0.size), jnp.float32)
+    text = jax.jit(lambda q, v: tree.fields(t, q, v, None, mass=True)).lower(q, q).compile().as_text()
+    assert text.count(" sine(") <= 2 and text.count(" cosine(") <= 2, (text.count(" sine("), text.count(" cosine("))
