@@ -24,7 +24,9 @@ with ``CBackend(gather="fields")``: one copy per field and ``mj_jacSite``; both:
 only where the control function reads the mass matrix, then one jitted batched measurement + controller call
 per control step), ``impedax-state`` (``CBackend(gather="state")``: no per-env Python; the batch stepped by
 ``mujoco.rollout``'s thread pool, one call per control period, the measurement from qpos/qvel by
-``impedax.tree`` in JAX), ``physics-threads`` (the physics alone on those threads, constant gravity torques;
+``impedax.tree`` in JAX), ``impedax-state-barrier`` (the same with the tree's intermediate values held by
+``jax.lax.optimization_barrier`` as before session 11, which XLA's CPU pipeline drops before fusion: the tree's
+chains recomputed in every consumer kernel; :func:`impedax.linalg.materialize` side by side), ``physics-threads`` (the physics alone on those threads, constant gravity torques;
 ``ratio_vs_physics_threads`` is each row over it), and ``impedax-packed``: an independent loop with the controller as one AOT-compiled batched
 executable over packed arrays (``impedax.realtime``'s layouts; a cross-check of the same closed loop, see
 ``_packed_c_loop``).
@@ -152,6 +154,7 @@ def c_rows(a):
     import numpy as np
 
     import impedax.sim as sim
+    from impedax import tree as tree_mod
     from impedax.sim.c_backend import CBackend
     from impedax.sim.c_threads import StateBatch, default_threads
 
@@ -207,30 +210,72 @@ def c_rows(a):
             for _ in range(n_steps):
                 steps.step()
 
+        env_barrier = _env(a.robot, "mujoco", a.iterations, a.ls_iterations, a.no_limits)
+        env_barrier.engine = CBackend(env_barrier.layout, gather="state")
+
+        def state_barrier():  # the tree's values held by optimization_barrier (traced on the first call)
+            keep = tree_mod._keep
+            tree_mod._keep = _barrier
+            try:
+                return sim.rollout(env_barrier, state, n_steps=n_steps, record=(), metrics=False)[0].time
+            finally:
+                tree_mod._keep = keep
+
         variants = {"physics": physics, "physics-threads": physics_threads, "physics+gather": physics_gather,
                     "impedax-state": lambda: sim.rollout(env_state, state, n_steps=n_steps, record=(),
                                                          metrics=False)[0].time,
+                    "impedax-state-barrier": state_barrier,
                     "impedax": lambda: sim.rollout(env, state, n_steps=n_steps, record=(), metrics=False)[0].time,
                     "impedax-fields": lambda: sim.rollout(env_fields, state, n_steps=n_steps, record=(),
                                                           metrics=False)[0].time,
                     "impedax-packed": _packed_c_loop(env, state, datas, n_steps)}
-        res = {}
-        for name, fn in variants.items():
-            first, best = _timed_call(fn, a.repeat)
-            res[name] = dict(compile_and_first_s=first, wall_s=best, env_steps_per_s=B * n_steps / best)
+        res = _round_robin(variants, a.repeat)
+        for r in res.values():
+            r["env_steps_per_s"] = B * n_steps / r["wall_s"]
         # the packed loop is the same closed loop: same final joint positions as impedax.sim's C backend
         fin = sim.rollout(env, state, n_steps=n_steps, record=(), metrics=False)[0]
         variants["impedax-packed"]()
         res["impedax-packed"]["max_abs_qpos_diff_vs_impedax"] = float(np.max(np.abs(
             np.asarray(fin.physics.qpos) - np.stack([d.qpos for d in datas]))))
         base, threaded = res["physics"]["env_steps_per_s"], res["physics-threads"]["env_steps_per_s"]
+        rounds = {name: np.array(r.pop("rounds_s")) for name, r in res.items()}
         for name, r in res.items():
             row = dict(backend="mujoco-c", variant=name, batch=B, steps=n_steps, **r,
                        ratio_vs_physics=r["env_steps_per_s"] / base,
+                       ratio_vs_physics_round_median=float(np.median(rounds["physics"] / rounds[name])),
                        ratio_vs_physics_threads=r["env_steps_per_s"] / threaded)
             rows.append(row)
             print(bc.table([row], list(row)), flush=True)
     return rows
+
+
+def _round_robin(variants: dict, repeat: int) -> dict:
+    """Each variant's compile + first call, then ``repeat`` rounds that time every variant once, in turn (a
+    burst of load on a shared machine then hits all variants of a round, not one variant's block of runs):
+    ``{name: {compile_and_first_s, wall_s (best), rounds_s (every round's seconds)}}``."""
+    import jax
+
+    res = {}
+    for name, fn in variants.items():
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn())
+        res[name] = dict(compile_and_first_s=time.perf_counter() - t0, rounds_s=[])
+    for _ in range(repeat):
+        for name, fn in variants.items():
+            t0 = time.perf_counter()
+            jax.block_until_ready(fn())
+            res[name]["rounds_s"].append(time.perf_counter() - t0)
+    for r in res.values():
+        r["wall_s"] = min(r["rounds_s"])
+    return res
+
+
+def _barrier(*xs):
+    """``jax.lax.optimization_barrier`` as ``impedax.tree._keep`` (before session 11)."""
+    import jax
+
+    out = jax.lax.optimization_barrier(xs)
+    return out[0] if len(xs) == 1 else out
 
 
 def _packed_c_loop(env, state, datas, n_steps):
