@@ -26,8 +26,9 @@ per control step), ``impedax-state`` (``CBackend(gather="state")``: no per-env P
 ``mujoco.rollout``'s thread pool, one call per control period, the measurement from qpos/qvel by
 ``impedax.tree`` in JAX), ``impedax-state-barrier`` (the same with the tree's intermediate values held by
 ``jax.lax.optimization_barrier`` as before session 11, which XLA's CPU pipeline drops before fusion: the tree's
-chains recomputed in every consumer kernel; :func:`impedax.linalg.materialize` side by side), ``physics-threads`` (the physics alone on those threads, constant gravity torques;
-``ratio_vs_physics_threads`` is each row over it), and ``impedax-packed``: an independent loop with the controller as one AOT-compiled batched
+chains recomputed in every consumer kernel; :func:`impedax.linalg.materialize` side by side),
+``physics-threads`` (the physics alone on those threads, constant gravity torques; ``ratio_vs_physics_threads``
+is each row over it), and ``impedax-packed``: an independent loop with the controller as one AOT-compiled batched
 executable over packed arrays (``impedax.realtime``'s layouts; a cross-check of the same closed loop, see
 ``_packed_c_loop``).
 

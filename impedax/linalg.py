@@ -38,15 +38,11 @@ def small_sum(x, axis: int, keepdims: bool = False):
     return total if keepdims else jnp.squeeze(total, axis)
 
 
-def _hold_branches(xs: tuple) -> tuple:
+@jax.custom_batching.custom_vmap
+def _hold(xs: tuple) -> tuple:
     """``xs`` through a conditional on a runtime predicate (both branches give the same values, NaN included)."""
     first = jnp.ravel(xs[0])[0]
     return jax.lax.cond(first == first, lambda zs: zs, lambda zs: tuple(z + jnp.zeros((), z.dtype) for z in zs), xs)
-
-
-@jax.custom_batching.custom_vmap
-def _hold(xs: tuple) -> tuple:
-    return _hold_branches(xs)
 
 
 @_hold.def_vmap
@@ -65,23 +61,19 @@ def _hold_cpu_jvp(primals, tangents):
     return _hold_cpu(primals[0]), tangents[0]  # the identity's derivative (tangents are not held)
 
 
-def materialize(*xs, elsewhere: str = "barrier"):
+def materialize(*xs):
     """``xs`` unchanged, computed once and stored: XLA does not fuse their computation into each consumer.
 
     XLA's fusion duplicates an elementwise producer into every consumer kernel; for a chain (the tree's
-    quaternion products, its ``sin``/``cos`` of the joint angles, a Cholesky factor's columns) that recomputes the
-    chain many times over. ``jax.lax.optimization_barrier`` stops that on the GPU, but XLA's CPU pipeline removes
-    barriers before fusion (seen in its optimised HLO: no barrier left, ``sin`` of the joint angles in 27 kernels
-    of the tree's program). On the CPU the values pass through a conditional on a runtime predicate instead
-    (both branches return the same values), which XLA neither inlines nor fuses through; under ``vmap`` the
-    whole batch passes through one conditional (``custom_vmap``), and derivatives are the identity's.
-    ``elsewhere``: what other platforms get: ``"barrier"`` (``optimization_barrier``) or ``"none"`` (the values
-    as they are: on a GPU duplicated elementwise work is cheap and every kernel boundary costs a launch). Chosen
-    at lowering (``lax.platform_dependent``). Returns one array for one argument, else a tuple."""
-    if elsewhere not in ("barrier", "none"):
-        raise ValueError(f"elsewhere must be 'barrier' or 'none', got {elsewhere!r}")
-    default = (lambda *ys: jax.lax.optimization_barrier(ys)) if elsewhere == "barrier" else (lambda *ys: ys)
-    out = jax.lax.platform_dependent(*xs, cpu=lambda *ys: _hold_cpu(ys), default=default)
+    quaternion products, its ``sin``/``cos`` of the joint angles) that recomputes the chain many times over.
+    ``jax.lax.optimization_barrier`` stops that on the GPU, but XLA's CPU pipeline removes barriers before fusion
+    (seen in its optimised HLO: no barrier left, ``sin`` of the joint angles in 27 kernels of the tree's program).
+    On the CPU the values pass through a conditional on a runtime predicate instead (both branches return the
+    same values), which XLA neither inlines nor fuses through; under ``vmap`` the whole batch passes through one
+    conditional (``custom_vmap``), and derivatives are the identity's. Other platforms get the barrier (chosen at
+    lowering: ``lax.platform_dependent``). Returns one array for one argument, else a tuple."""
+    out = jax.lax.platform_dependent(*xs, cpu=lambda *ys: _hold_cpu(ys),
+                                     default=lambda *ys: jax.lax.optimization_barrier(ys))
     return out[0] if len(xs) == 1 else tuple(out)
 
 

@@ -138,5 +138,3 @@ def test_materialize_keeps_values_and_derivatives():
     # the duplicated kernels it removes from the tree's program
     conditionals = lambda f, *a: jax.jit(f).lower(*a).compile().as_text().count(" conditional(")  # noqa: E731
     assert conditionals(held, x) == 7 and conditionals(jax.vmap(held), xb) == 7 and conditionals(plain, x) == 0
-    with pytest.raises(ValueError, match="elsewhere"):
-        la.materialize(x, elsewhere="gpu")
