@@ -111,6 +111,7 @@ _SOURCES = (("mjx solver", ("mjx/_src/solver.py",)), ("mjx constraints", ("mjx/_
             ("mjx collision", ("mjx/_src/collision",)),
             ("mjx dynamics", ("mjx/_src/smooth.py", "mjx/_src/passive.py", "mjx/_src/forward.py",
                               "mjx/_src/derivative.py", "mjx/_src/sensor.py")),
+            ("tree dynamics", ("impedax/tree.py", "impedax/sim/tree_grad.py")),
             ("measurement", ("impedax/measure.py",)),
             ("controller", ("impedax/controller.py", "impedax/nullspace.py", "impedax/linalg.py", "impedax/filters.py",
                             "impedax/faults.py", "impedax/orientation.py", "impedax/validation.py")),

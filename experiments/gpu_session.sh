@@ -85,3 +85,11 @@ want x14_iiwa && part x14_iiwa ${TS:-330} tune_gains.py --tasks iiwa_track --par
 want grad_wipe && part grad_wipe ${GWI_S:-420} bench_gradients.py --task wipe --horizons 300 --batches 32 --repeat 3 --variants off/full/default/windows:50,off/full/all-contacts/windows:50
 want contact_q && part contact_q ${TS:-420} contact_gradients.py --horizons 50,100,200,300 --variants ${CQ_V:-nominal:0/50,soft_smooth:50} --n-envs 32 --pairs 64
 echo total $SECONDS s
+# session 12: MJX's values with the derivatives of impedax.tree's rigid-body dynamics (MJXBackend.dynamics_grad =
+# "tree", impedax.sim.tree_grad: the reverse pass no longer runs through MJX's smooth dynamics or solver). tgrad: one
+# tuning iteration at B = 256, T = 300 (gradients_win's size), MJX's derivatives vs the tree's, full backpropagation
+# and windows of 50, side by side (cosines against the first row); tproj_track: xproj_track's comparison with the
+# tree's derivatives for the projected Adam (free space: the tree's check refuses contact tasks).
+TG=${TG:-off/full/default/full,off/tree/default/full,off/full/default/windows:50,off/tree/default/windows:50}
+want tgrad && part tgrad ${TG_S:-300} bench_gradients.py --horizons 300 --batches 256 --repeat 3 --variants $TG
+want tproj_track && part tproj_track ${TS:-330} tune_gains.py --tasks panda_track --params gains $X14 --grad-envs 64 --grad-iters 45 --dynamics-grad tree --methods ${XP_M:-default,adam_proj,cmaes,sep_cmaes}

@@ -102,6 +102,9 @@ def parse(argv=None):
                    help="checkpoint option of impedax.sim.rollout for the gradient ('step', 'dots', 'solver', 'every:K')")
     p.add_argument("--solver-grad", default="full", choices=("full", "straight_through"),
                    help="MJX constraint solver in reverse mode (MJXBackend.solver_grad)")
+    p.add_argument("--dynamics-grad", default="mjx", choices=("mjx", "tree"),
+                   help="whose derivatives the gradient methods take (MJXBackend.dynamics_grad): MJX's own, or "
+                        "impedax.tree's at MJX's values (impedax.sim.tree_grad; free space only)")
     p.add_argument("--soft-contact", type=float, default=0.0,
                    help="wipe: solref time constant [s] of the pad in the differentiated model only (0: off)")
     p.add_argument("--smooth-force", action="store_true",
@@ -238,6 +241,9 @@ def run_task(name, a, out: Path):
     if a.solver_grad != "full":  # the forward values are unchanged: only the gradient programs differ
         for o in {id(obj): obj, id(grad_obj): grad_obj}.values():
             o.env.engine.solver_grad = a.solver_grad
+    if a.dynamics_grad != "mjx":  # MJX's values, the tree's derivatives (every program: the values are MJX's)
+        for o in {id(obj): obj, id(grad_obj): grad_obj}.values():
+            o.env.engine.dynamics_grad = a.dynamics_grad
     d, P = space.size, a.popsize
     val = env.reset(jax.random.PRNGKey(20_000 + a.seed), a.val_envs)
     tests = [env.reset(jax.random.PRNGKey(10_000 + i), a.n_envs) for i in range(a.test_envs // a.n_envs)]
@@ -328,7 +334,8 @@ def run_task(name, a, out: Path):
         curves[m]["train_loss"] = [h["loss"] for h in r.history if "val" in h]
     plot_curves(f"{name} ({a.params}, {d} parameters)", curves, results.get("default", {}).get("final_loss"),
                 out / f"curves_{name}.png")
-    return dict(description=desc, params=a.params, init=a.init, remat=ck, solver_grad=a.solver_grad, truncate=a.truncate,
+    return dict(description=desc, params=a.params, init=a.init, remat=ck, solver_grad=a.solver_grad,
+                dynamics_grad=a.dynamics_grad, truncate=a.truncate,
                 parallel_windows=par, soft_contact=a.soft_contact,
                 smooth_force=a.smooth_force, n_params=d, horizon=a.horizon, grad_envs=a.grad_envs,
                 n_envs=a.n_envs, test_envs=a.test_envs, budget_env_steps=G, bb_budget_env_steps=BB,

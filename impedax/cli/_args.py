@@ -178,6 +178,9 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--projected", action="store_true",
                    help="gradient methods: projected gradient descent on the gains' bounds (an optimum on a bound, "
                         "e.g. the largest stiffness, is reached in finite steps; tuning.methods.gradient)")
+    t.add_argument("--dynamics-grad", choices=("mjx", "tree"), default="mjx",
+                   help="whose derivatives: MJX's own, or impedax.tree's rigid-body dynamics at MJX's values (a "
+                        "smaller reverse program; joint friction and limit forces held; free-space tasks only)")
     t.add_argument("--patience", type=_positive_int, default=None, help="early stop after this many iterations "
                    "without a 0.1%% improvement")
     t.add_argument("--eval-envs", type=int, default=16,

@@ -77,7 +77,10 @@ def run_tune(args) -> int:
              f"--iterations 5 here, or run on a GPU")
     gains0 = make_gains(args)
     robot, task, cfg, rnd = make_setup(args)
-    env = tuning.make_env(robot, task=task, controller=cfg, randomization=rnd)
+    try:
+        env = tuning.make_env(robot, task=task, controller=cfg, randomization=rnd, dynamics_grad=args.dynamics_grad)
+    except ValueError as e:
+        raise UsageError(f"--dynamics-grad {args.dynamics_grad}: {e}") from None
     zero_axes = (2,) if args.task == "wipe" else ()
     space = tuning.gains_space(initial=gains0, zero_stiffness_axes=zero_axes)
     loss = task.loss()  # the task's own tuning loss

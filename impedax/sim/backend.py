@@ -89,6 +89,33 @@ def _geom_arm(m: mujoco.MjModel, arms) -> np.ndarray:
     return owner[m.geom_bodyid]
 
 
+def measure_frames(layout: Layout, raw: dict, jacp, jacr):
+    """(B, A, ...) :class:`impedax.Measurement` s (root frames, translation rows first: the math of
+    :func:`impedax.measure.measure_mujoco`, batched, jnp) from per-env world-frame quantities: ``raw`` holds
+    MuJoCo's ``qpos`` (B, nq), ``qvel`` (B, nv), ``xpos`` (B, nbody, 3), ``xquat`` (B, nbody, 4), ``xmat``
+    (B, nbody, 9), ``site_xpos`` (B, nsite, 3), ``mass`` (B, nv, nv) and ``qfrc_bias`` (B, nv); ``jacp``, ``jacr``
+    (B, A, 3, n) the world-frame site Jacobians of the arms' joints."""
+    import jax
+    import jax.numpy as jnp
+
+    from impedax import orientation as ori
+    from impedax.linalg import small_sum
+    from impedax.types import Measurement
+
+    L, dtype = layout, raw["xpos"].dtype
+    sites, bases = L.sites, L.bases
+    rot_t = jnp.swapaxes(raw["xmat"][:, bases].reshape(-1, len(bases), 3, 3), -1, -2)  # (B, A, 3, 3)
+    # products as elementwise sums over the 3 axis (no dot: a library call per product on the CPU)
+    position = small_sum(rot_t * (raw["site_xpos"][:, sites] - raw["xpos"][:, bases])[..., None, :], -1)
+    rotate = lambda j: small_sum(rot_t[..., None] * j[..., None, :, :], -2)  # noqa: E731  (R^T j)
+    jac = jnp.concatenate([rotate(jacp), rotate(jacr)], -2)
+    q_site = ori.multiply(raw["xquat"][:, L.flange_bodies], jnp.asarray(L.model.site_quat[sites], dtype))
+    orientation = ori.multiply(ori.conjugate(raw["xquat"][:, bases]), q_site)
+    mass = jax.vmap(lambda d: raw["mass"][:, d[:, None], d[None, :]], out_axes=1)(L.dof_adr)
+    return Measurement(q=raw["qpos"][:, L.qpos_adr], dq=raw["qvel"][:, L.dof_adr], position=position,
+                       orientation=orientation, jacobian=jac, mass_matrix=mass, bias=raw["qfrc_bias"][:, L.dof_adr])
+
+
 def flange_xfrc(xp, wrench, site_pos, com_pos, base_rot):
     """MuJoCo ``xfrc_applied`` rows (A, 6) of the flange bodies for a wrench (A, 6) acting at the flange
     sites in the arms' root frames: world force ``R_b f`` and moment ``R_b m + (p_site - p_com) x R_b f``

@@ -34,11 +34,9 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from impedax import orientation as ori
 from impedax import tree as tree_mod
 from impedax.measure import _static_joint_info, jacobian_from_axes
-from impedax.linalg import small_sum
-from impedax.sim.backend import Layout, flange_xfrc
+from impedax.sim.backend import Layout, flange_xfrc, measure_frames
 from impedax.sim.c_threads import StateBatch, default_threads, env_models
 from impedax.sim.state import PhysicsState
 from impedax.types import Measurement
@@ -280,16 +278,7 @@ class CBackend:
         else:
             take = jax.vmap(lambda j, d: j[:, :, d], in_axes=(1, 0), out_axes=1)  # (B, A, 3, nv) -> (B, A, 3, n)
             jacp, jacr = take(raw["jacp"], L.dof_adr), take(raw["jacr"], L.dof_adr)
-        rot_t = jnp.swapaxes(raw["xmat"][:, bases].reshape(-1, len(bases), 3, 3), -1, -2)  # (B, A, 3, 3)
-        # products as elementwise sums over the 3 axis (no dot: a library call per product on the CPU)
-        position = small_sum(rot_t * (raw["site_xpos"][:, sites] - raw["xpos"][:, bases])[..., None, :], -1)
-        rotate = lambda j: small_sum(rot_t[..., None] * j[..., None, :, :], -2)  # noqa: E731  (R^T j)
-        jac = jnp.concatenate([rotate(jacp), rotate(jacr)], -2)
-        q_site = ori.multiply(raw["xquat"][:, L.flange_bodies], jnp.asarray(L.model.site_quat[sites], dtype))
-        orientation = ori.multiply(ori.conjugate(raw["xquat"][:, bases]), q_site)
-        mass = jax.vmap(lambda d: raw["mass"][:, d[:, None], d[None, :]], out_axes=1)(L.dof_adr)
-        return Measurement(q=raw["qpos"][:, L.qpos_adr], dq=raw["qvel"][:, L.dof_adr], position=position,
-                           orientation=orientation, jacobian=jac, mass_matrix=mass, bias=raw["qfrc_bias"][:, L.dof_adr])
+        return measure_frames(L, raw, jacp, jacr)
 
     def sense(self, batch: _Batch, mass: bool = True):
         """``mj_step1`` of every env; the raw quantities in ``batch.raw`` (also usable

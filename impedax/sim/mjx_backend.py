@@ -46,6 +46,11 @@ class MJXBackend:
     #: reverse pass; the gradient is exact where no constraint force acts and ignores the constraint
     #: forces' dependence on the parameters elsewhere (frictionloss, active limits, contacts).
     solver_grad = "full"
+    #: Whose derivatives reverse mode takes (set before the env's first compile): ``"mjx"`` differentiates MJX
+    #: itself; ``"tree"`` keeps MJX's values and takes the derivatives of :mod:`impedax.tree`'s measurement and
+    #: transition at the same inputs (:mod:`impedax.sim.tree_grad`: a much smaller reverse program; constraint
+    #: forces held, like ``"straight_through"``; free space only).
+    dynamics_grad = "mjx"
 
     def __init__(self, layout: Layout, impl: str = "jax"):
         self.layout, self.impl = layout, impl
@@ -116,6 +121,7 @@ class MJXBackend:
         dx = mjx.fwd_actuation(mxi, dx)
         dx = mjx.fwd_acceleration(mxi, dx)
         dx = dx.replace(qacc=dx.qacc_smooth) if dx._impl.efc_J.size == 0 else self._solve(mxi, dx)
+        held = [dx.qfrc_constraint]  # each physics step's constraint force (the tree's transition holds them)
         integ = mxi.opt.integrator
         if integ == mujoco.mjtIntegrator.mjINT_EULER:
             dx = mjx.euler(mxi, dx)
@@ -127,7 +133,8 @@ class MJXBackend:
             raise NotImplementedError(f"integrator {integ}")
         for _ in range(L.substeps - 1):
             dx = mjx.step(mxi, dx)
-        return dx, self._contact_force_one(dx)
+            held.append(dx.qfrc_constraint)
+        return dx, self._contact_force_one(dx), jnp.stack(held)
 
     def _solve(self, mxi, dx):
         """``mjx.solve`` with the reverse-mode treatment :attr:`solver_grad`; its outputs are tagged
@@ -147,11 +154,34 @@ class MJXBackend:
         return dx.replace(qacc=qacc, qfrc_constraint=qfrc, _impl=dx._impl.replace(efc_force=efc))
 
     def step(self, physics, model, control, inputs):
+        if self.dynamics_grad == "tree":
+            return self._step_tree_grad(physics, model, control, inputs)
+        if self.dynamics_grad != "mjx":
+            raise ValueError(f"dynamics_grad must be 'mjx' or 'tree', got {self.dynamics_grad!r}")
         dx = jax.vmap(self._sense)(physics, model)
         meas = jax.vmap(self.measure)(dx)
         tau, wrench, inputs, out = control(meas, inputs)
-        dx, cf = jax.vmap(self._actuate)(dx, model, tau, wrench)
+        dx, cf, _ = jax.vmap(self._actuate)(dx, model, tau, wrench)
         return dx, cf, inputs, out
+
+    def _step_tree_grad(self, physics, model, control, inputs):
+        """:meth:`step` with MJX's values and :mod:`impedax.sim.tree_grad`'s derivatives."""
+        from impedax.sim.tree_grad import TreeDynamics, surrogate
+
+        td = self.__dict__.get("_tree_dynamics")
+        if td is None:
+            td = self._tree_dynamics = TreeDynamics(self.layout)
+        sg = jax.lax.stop_gradient
+        ph, mp = sg(physics), sg(model)
+        inertial = (model.body_mass, model.body_ipos, model.body_inertia) if model.randomized else None
+        dx = jax.vmap(self._sense)(ph, mp)
+        meas = surrogate(td.measure, jax.vmap(self.measure)(dx), (physics.qpos, physics.qvel, inertial))
+        tau, wrench, inputs, out = control(meas, inputs)
+        new, cf, held = jax.vmap(self._actuate)(dx, mp, sg(tau), sg(wrench))
+        qpos, qvel = surrogate(td.transition, (new.qpos, new.qvel),
+                               (physics.qpos, physics.qvel, tau, wrench, inertial, model.dof_damping,
+                                jnp.swapaxes(held, 0, 1), dx.ctrl))
+        return new.replace(qpos=qpos, qvel=qvel), cf, inputs, out
 
     def contact_force(self, physics):
         return jax.vmap(self._contact_force_one)(physics)

@@ -65,12 +65,23 @@ class FilterEnv(Env):
 
 
 def make_env(robot, task=None, controller: Optional[ix.ControllerConfig] = None, tune_filters: bool = False,
-             ls_iterations: int = 4, **kwargs) -> Env:
+             ls_iterations: int = 4, dynamics_grad: str = "mjx", **kwargs) -> Env:
     """An MJX env that reverse-mode can pass through: ``impl="jax"``, one solver iteration (no
-    ``while_loop``), a fixed-length line search of ``ls_iterations``. ``tune_filters``: a :class:`FilterEnv`."""
+    ``while_loop``), a fixed-length line search of ``ls_iterations``. ``tune_filters``: a :class:`FilterEnv`.
+    ``dynamics_grad``: ``"mjx"`` (MJX's own derivatives) or ``"tree"`` (MJX's values with the derivatives of
+    :mod:`impedax.tree`'s smooth dynamics, constraint forces held: a smaller reverse program; free space only,
+    :mod:`impedax.sim.tree_grad`)."""
+    if dynamics_grad not in ("mjx", "tree"):
+        raise ValueError(f"dynamics_grad must be 'mjx' or 'tree', got {dynamics_grad!r}")
     cls = FilterEnv if tune_filters else Env
-    return cls(robot, controller=controller, task=task, backend="mjx", impl="jax", solver_iterations=1,
-               ls_iterations=ls_iterations, **kwargs)
+    env = cls(robot, controller=controller, task=task, backend="mjx", impl="jax", solver_iterations=1,
+              ls_iterations=ls_iterations, **kwargs)
+    if dynamics_grad == "tree":
+        from impedax.sim.tree_grad import check_model
+
+        check_model(env.layout)  # refused now, not at the first trace
+        env.engine.dynamics_grad = "tree"
+    return env
 
 
 def check_differentiable(env: Env):
