@@ -129,8 +129,8 @@ def test_transition_derivatives_match_central_differences_of_mj_step():
         assert np.max(np.abs(con)) == 0.0
         return np.concatenate([qp, qv])
 
-    np.testing.assert_allclose(tree_out(jnp.asarray(x0)), mj_out(x0), rtol=0, atol=1e-12)
-    jac = np.asarray(jax.jacrev(tree_out)(jnp.asarray(x0)))
+    np.testing.assert_allclose(jax.jit(tree_out)(jnp.asarray(x0)), mj_out(x0), rtol=0, atol=1e-12)
+    jac = np.asarray(jax.jit(jax.jacrev(tree_out))(jnp.asarray(x0)))
     eps = 1e-6
     fd = np.stack([(mj_out(x0 + eps * e) - mj_out(x0 - eps * e)) / (2 * eps) for e in np.eye(x0.size)], 1)
     moving = np.abs(fd) > 0  # world-body mass entries move nothing
