@@ -175,12 +175,14 @@ class MJXBackend:
         ph, mp = sg(physics), sg(model)
         inertial = (model.body_mass, model.body_ipos, model.body_inertia) if model.randomized else None
         dx = jax.vmap(self._sense)(ph, mp)
-        meas = surrogate(td.measure, jax.vmap(self.measure)(dx), (physics.qpos, physics.qvel, inertial))
+        q, v = physics.qpos, physics.qvel
+        # one node for what both read of the state: its reverse pass is the tree's, once per period
+        raw = surrogate(td.fields, td.fields_of_mjx(self.mjx_model, dx), (q, v, inertial))
+        meas = surrogate(td.measure_from, jax.vmap(self.measure)(dx), (raw, q, v))
         tau, wrench, inputs, out = control(meas, inputs)
         new, cf, held = jax.vmap(self._actuate)(dx, mp, sg(tau), sg(wrench))
-        qpos, qvel = surrogate(td.transition, (new.qpos, new.qvel),
-                               (physics.qpos, physics.qvel, tau, wrench, inertial, model.dof_damping,
-                                jnp.swapaxes(held, 0, 1), dx.ctrl))
+        qpos, qvel = surrogate(td.transition_from, (new.qpos, new.qvel),
+                               (raw, q, v, tau, wrench, inertial, model.dof_damping, jnp.swapaxes(held, 0, 1), dx.ctrl))
         return new.replace(qpos=qpos, qvel=qvel), cf, inputs, out
 
     def contact_force(self, physics):

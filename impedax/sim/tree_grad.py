@@ -5,8 +5,10 @@ Reverse mode through an MJX rollout spends most of its kernels in the transpose 
 ``experiments/PERFORMANCE.md``). :mod:`impedax.tree` computes the same quantities (frames, site Jacobians,
 bias forces, joint-space inertia; to 1e-12 of MuJoCo's in float64) as one small elementwise program. With
 ``dynamics_grad="tree"`` the forward pass stays MJX's, bit for bit, and the backward pass differentiates the
-tree's version of the same two functions of each control period at the same inputs:
+tree's version of the same functions of each control period at the same inputs:
 
+- what both of the following read of the state, :data:`FIELDS` ``(qpos, qvel, inertial) -> frames, joint axes,
+  bias forces, inertia`` (:meth:`TreeDynamics.fields`; one node, so that its reverse pass runs once a period);
 - the measurement ``(qpos, qvel, inertial) -> Measurement`` (:meth:`TreeDynamics.measure`);
 - the transition ``(qpos, qvel, tau, wrench, inertial, damping) -> (qpos', qvel')`` (:meth:`TreeDynamics.transition`):
   MuJoCo's Euler / implicitfast step of motor actuators (ctrl clamped to ``ctrlrange``), joint damping
@@ -37,6 +39,10 @@ from impedax.linalg import cholesky_solve, small_sum
 from impedax.measure import _static_joint_info, jacobian_from_axes
 from impedax.sim.backend import Layout, flange_xfrc, measure_frames
 
+# what the measurement and the transition read of a state (MuJoCo's names; ``xmat`` flat (..., nbody, 9), ``mass``
+# dense (..., nv, nv)): in the MJX step one surrogate node of these per period, shared by both, so that the
+# reverse pass differentiates the tree's kinematics and dynamics at a state once
+FIELDS = ("xpos", "xquat", "xmat", "xanchor", "xaxis", "site_xpos", "xipos", "qfrc_bias", "mass")
 _EULER = int(mujoco.mjtIntegrator.mjINT_EULER)
 _IMPLICITFAST = int(mujoco.mjtIntegrator.mjINT_IMPLICITFAST)
 
@@ -112,23 +118,43 @@ class TreeDynamics:
         self.timestep, self.substeps = float(m.opt.timestep), int(layout.substeps)
         self._damping = np.asarray(m.dof_damping, float)
 
-    def _fields(self, qpos, qvel, inertial):
+    def fields(self, qpos, qvel, inertial=None) -> dict:
+        """The tree's :data:`FIELDS` at ``qpos`` (B, nq), ``qvel`` (B, nv) (MuJoCo's names and layouts, B
+        leading); ``inertial``: per-env ``(body_mass, body_ipos, body_inertia)`` or None (the model's)."""
         out = tree_mod.fields(self.tree, qpos, qvel, inertial, bias=True, mass=True)
-        return dict(out, qpos=qpos, qvel=qvel)
+        return {k: out[k] for k in FIELDS}
+
+    @staticmethod
+    def fields_of_mjx(mx, dx) -> dict:
+        """The same :data:`FIELDS` read from a batch of ``mjx.Data`` after ``fwd_position``/``fwd_velocity``."""
+        from mujoco import mjx
+
+        out = {k: getattr(dx, k) for k in FIELDS if k != "mass"}
+        out["xmat"] = out["xmat"].reshape(out["xmat"].shape[:-2] + (9,))
+        out["mass"] = jax.vmap(mjx.full_m, in_axes=(None, 0))(mx, dx)
+        return out
 
     def measure(self, qpos, qvel, inertial=None):
         """(B, A, ...) :class:`impedax.Measurement` s at ``qpos`` (B, nq), ``qvel`` (B, nv); ``inertial``:
         per-env ``(body_mass, body_ipos, body_inertia)`` or None (the model's)."""
-        raw = self._fields(qpos, qvel, inertial)
+        return self.measure_from(self.fields(qpos, qvel, inertial), qpos, qvel)
+
+    def measure_from(self, raw, qpos, qvel):
+        """:meth:`measure` from the :data:`FIELDS` ``raw`` at ``qpos``, ``qvel``."""
         jacp, jacr = (jnp.swapaxes(j, -1, -2) for j in jacobian_from_axes(  # (B, A, 3, n) x 2
             raw["xaxis"][:, self._jid], raw["xanchor"][:, self._jid], raw["site_xpos"][:, self.layout.sites],
             self._hinge, self._moves))
-        return measure_frames(self.layout, raw, jacp, jacr)
+        return measure_frames(self.layout, dict(raw, qpos=qpos, qvel=qvel), jacp, jacr)
 
-    def transition(self, qpos, qvel, tau, wrench, inertial, damping, qfrc_constraint, ctrl):
+    def transition_from(self, first, qpos, qvel, tau, wrench, inertial, damping, qfrc_constraint, ctrl):
+        """:meth:`transition` with the :data:`FIELDS` ``first`` at ``(qpos, qvel)`` given (its first substep's)."""
+        return self.transition(qpos, qvel, tau, wrench, inertial, damping, qfrc_constraint, ctrl, first=first)
+
+    def transition(self, qpos, qvel, tau, wrench, inertial, damping, qfrc_constraint, ctrl, first=None):
         """``(qpos', qvel')`` after one control period: ``tau`` (B, A, n) [Nm] on the arms' actuators (the other
         actuators at ``ctrl`` (B, nu)), ``wrench`` (B, A, 6) at the flange sites in the root frames [N, Nm],
-        ``damping`` (B, nv) [Nm s/rad], ``qfrc_constraint`` (substeps, B, nv) held constraint forces."""
+        ``damping`` (B, nv) [Nm s/rad], ``qfrc_constraint`` (substeps, B, nv) held constraint forces; ``first``:
+        the :data:`FIELDS` at ``(qpos, qvel)`` if known (else computed)."""
         L, h = self.layout, self.timestep
         dtype = qpos.dtype
         qfrc_constraint, ctrl = jax.lax.stop_gradient((jnp.asarray(qfrc_constraint), jnp.asarray(ctrl)))  # held
@@ -137,7 +163,7 @@ class TreeDynamics:
         qfrc_act = jnp.zeros_like(qvel).at[:, self._act_dof].add(force)
         xfrc = None
         for s in range(self.substeps):
-            f = self._fields(qpos, qvel, inertial)
+            f = first if s == 0 and first is not None else self.fields(qpos, qvel, inertial)
             if xfrc is None:  # the world-frame wrench at the flange bodies' COMs, held (as xfrc_applied is)
                 xfrc = jax.vmap(lambda w, sp, cp, r: flange_xfrc(jnp, w, sp, cp, r))(
                     jnp.asarray(wrench, dtype), f["site_xpos"][:, L.sites], f["xipos"][:, L.flange_bodies],
