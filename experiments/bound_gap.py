@@ -56,31 +56,41 @@ def snapped(space, theta_vec, snap):
     return v, np.flatnonzero(lo | hi).tolist()
 
 
-def main(argv=None):
-    a = parse(argv)
+def c_engine_scorer(task: str, n_envs: int, chunks: int, horizon: int):
+    """``(space, score)`` for ``task``: its 14-gain space (tune_gains' base space, without building an MJX env) and
+    ``score(gains) -> float``, the mean tuning loss on MuJoCo's C engine over tune_gains' test envs (seeds
+    10 000 + i, ``chunks`` x ``n_envs``, ``horizon`` control steps)."""
     import jax
-    import jax.numpy as jnp
 
-    from impedax import tuning
     from impedax.sim import rollout, tasks
     from impedax.tuning.losses import LossContext
 
-    run = Path(a.run)
-    res = json.loads((run / "results.json").read_text())
-    task = a.task or next(iter(res["tasks"]))
     e = tasks.get(task)
     robot = e.load_robot()
     env = e.make_env(robot, backend="mujoco", controller=controller(robot, False))
-    loss, space = e.loss(), e.gains_space()  # tune_gains' base space (build_env's) without building an MJX env
-    states = [env.reset(jax.random.PRNGKey(10_000 + i), a.n_envs) for i in range(a.chunks)]
+    loss, space = e.loss(), e.gains_space()
+    states = [env.reset(jax.random.PRNGKey(10_000 + i), n_envs) for i in range(chunks)]
 
     def score(gains):
         out = []
         for st in states:
-            _, traj, _ = rollout(env, st, params=gains, n_steps=a.horizon, record=loss.records, metrics=False)
-            ctx = LossContext.of(env, st)
-            out.append(np.atleast_1d(np.asarray(loss(traj, ctx)[0])))
+            _, traj, _ = rollout(env, st, params=gains, n_steps=horizon, record=loss.records, metrics=False)
+            out.append(np.atleast_1d(np.asarray(loss(traj, LossContext.of(env, st))[0])))
         return float(np.mean(np.concatenate(out)))
+
+    return space, score
+
+
+def main(argv=None):
+    a = parse(argv)
+    import jax.numpy as jnp
+
+    from impedax import tuning
+
+    run = Path(a.run)
+    res = json.loads((run / "results.json").read_text())
+    task = a.task or next(iter(res["tasks"]))
+    space, score = c_engine_scorer(task, a.n_envs, a.chunks, a.horizon)
 
     rows, t0 = {}, time.perf_counter()
     for f in sorted((run / task).glob("*_params.json")):
