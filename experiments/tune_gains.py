@@ -23,6 +23,8 @@ Methods (``--methods``):
 - ``adam_proj_soft``: ``adam_soft`` as projected descent (both of the above: the wipe's gains start on a bound);
 - ``many``: ``--learners`` K Adam learners in one compiled iteration (vmap), learning rates ``--lr`` x
   geometric factors 1/4..4, each on its own fresh envs; the answer is the best of K on validation;
+- ``many_proj``: ``many`` as projected descent; with ``--init-spread S`` the learners but the first start at
+  random points around the start (multi-start: a plateau one learner stalls on, another may not reach);
 - ``cmaes`` (full covariance, skipped above 100 parameters), ``sep_cmaes`` (diagonal, any dimension),
   ``random`` (uniform in the box), ``bo`` (Gaussian process, sequential; skipped above 50 parameters): P
   candidates per generation on ``--n-envs`` fresh envs.
@@ -60,9 +62,11 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _tune_tasks import PARAMS, TASKS, build_env, parameterise  # noqa: E402
 
-METHODS = ("default", "adam", "adam_proj", "adam_soft", "adam_proj_soft", "many", "cmaes", "sep_cmaes", "random", "bo")
+METHODS = ("default", "adam", "adam_proj", "adam_soft", "adam_proj_soft", "many", "many_proj", "cmaes", "sep_cmaes",
+           "random", "bo")
 BLACKBOX = ("cmaes", "sep_cmaes", "random", "bo")
-GRADIENT = ("adam", "adam_proj", "adam_soft", "adam_proj_soft", "many")
+GRADIENT = ("adam", "adam_proj", "adam_soft", "adam_proj_soft", "many", "many_proj")
+MANY = ("many", "many_proj")  # K learners: K x the gradient budget
 SOFT = ("adam_soft", "adam_proj_soft")  # differentiate the softened model / loss
 
 
@@ -72,7 +76,7 @@ def parse(argv=None):
     p.add_argument("--tasks", default="panda_track,iiwa_track,panda_wipe")
     p.add_argument("--params", default="gains", choices=PARAMS, help="parameterisation")
     p.add_argument("--knots", type=int, default=16, help="knots of the schedule parameterisation")
-    p.add_argument("--methods", default=",".join(m for m in METHODS if m not in SOFT + ("adam_proj",)),
+    p.add_argument("--methods", default=",".join(m for m in METHODS if m not in SOFT + ("adam_proj", "many_proj")),
                    help="comma-separated; a gradient method may name its own learning rate: adam:0.5")
     p.add_argument("--n-envs", type=int, default=256, help="envs per black-box evaluation (and per validation)")
     p.add_argument("--grad-envs", type=int, default=32, help="fresh envs per gradient step")
@@ -87,7 +91,9 @@ def parse(argv=None):
     p.add_argument("--bb-budget-env-steps", type=float, default=None,
                    help="black-box budget [env-steps] (overrides --bb-factor; at least 10x the gradient budget)")
     p.add_argument("--popsize", type=int, default=16, help="candidates per black-box generation")
-    p.add_argument("--learners", type=int, default=8, help="K learners of 'many'")
+    p.add_argument("--learners", type=int, default=8, help="K learners of 'many' / 'many_proj'")
+    p.add_argument("--init-spread", type=float, default=0.0,
+                   help="'many' / 'many_proj': learners 1..K-1 start at the start + this x N(0, 1) (unconstrained units)")
     p.add_argument("--sigma", type=float, default=1.0, help="initial ES step [unconstrained units]")
     p.add_argument("--box", type=float, default=6.0, help="random search / BO box [-box, box] per coordinate")
     p.add_argument("--bo-max-evals", type=int, default=64, help="cap on BO evaluations (GP cost grows)")
@@ -171,10 +177,11 @@ def make_method(label, a, n_iters, d):
     sched = optax.cosine_decay_schedule(float(lr) if lr else a.lr, max(1, n_iters), alpha=0.1)
     if name in ("adam", "adam_proj", "adam_soft", "adam_proj_soft"):
         return tuning.methods.gradient(optax.adam(sched), name=label, projected=name in ("adam_proj", "adam_proj_soft"))
-    if name == "many":
+    if name in MANY:
         k = a.learners
         scales = np.geomspace(0.25, 4.0, k) if k > 1 else np.ones(1)
-        return tuning.methods.many(k, optax.adam(sched), lr_scales=scales, name=label)
+        return tuning.methods.many(k, optax.adam(sched), lr_scales=scales, init_spread=a.init_spread, name=label,
+                                   projected=name == "many_proj")
     if name == "cmaes":
         return None if d > 100 else tuning.blackbox.cmaes(a.popsize, sigma=a.sigma, box=3 * a.box)
     if name == "sep_cmaes":
@@ -276,7 +283,7 @@ def run_task(name, a, out: Path):
         nominal = method_of(m) not in SOFT and any(method_of(x) in SOFT for x in a.methods)
         gobj = obj if nominal else grad_obj
         prob = tuning.Problem(gobj if grad else obj, batch_size=bs, key=jax.random.PRNGKey(a.seed + 1))
-        budget = G * (a.learners if method_of(m) == "many" else 1) if grad else BB
+        budget = G * (a.learners if method_of(m) in MANY else 1) if grad else BB
         t0 = time.perf_counter()
         r = tuning.run(meth, prob, x0, budget_env_steps=budget, time_limit_s=a.method_time_s or None,
                        max_iters=a.bo_max_evals if m == "bo" else None, validation=val, val_pad=P,
@@ -285,7 +292,7 @@ def run_task(name, a, out: Path):
         results[m] = dict(final_loss=r.best_val, env_steps=r.env_steps, wall_s=r.wall_s, stopped=r.stopped,
                           iterations=len(r.history), compile_s=r.compile_s, eval_s=r.eval_s, warmup_s=r.warmup_s,
                           total_s=time.perf_counter() - t0)
-        if method_of(m) == "many":
+        if method_of(m) in MANY:
             results[m]["learner_val"] = list(map(float, r.final_val))
         print(f"  {m:9s} val {r.best_val:.5g} after {r.env_steps:.3g} env-steps, {r.wall_s:.1f} s "
               f"({len(r.history)} it, {r.stopped}; compile {r.compile_s:.1f} s, warm-up {r.warmup_s:.1f} s)",

@@ -422,6 +422,14 @@ def test_many_learners_return_all_and_the_best_by_validation():
     # the answer: the best validation loss over learners and iterations (the last snapshot)
     assert res.best_val <= min(res.final_val) and res.snapshots[-1][3] == res.best_val
     np.testing.assert_allclose(float(obj.population(res.x[None], val)[0][0]), res.best_val, rtol=1e-12)
+    # multi-start: learners 1..K-1 start at x0 + spread x N(0, 1) (learner 0 at x0), in projected mode too
+    for proj in (False, True):
+        ms = tuning.methods.many(4, optax.adam(0.1), init_spread=0.5, projected=proj).init(prob, jnp.zeros(3),
+                                                                                         jax.random.PRNGKey(5))
+        starts = np.asarray(ms["x"])
+        np.testing.assert_array_equal(starts[0], 0.0)
+        assert np.all(np.abs(starts[1:]) > 0) and 0.1 < np.std(starts[1:]) < 1.5
+        assert len({tuple(r) for r in starts.round(6)}) == 4
     # task variants: one Randomization per learner (here any object the env's reset accepts)
     prob_v = tuning.Problem(obj, batch_size=8, variants=["a", "b", "c"])
     assert prob_v.draw_many(jax.random.PRNGKey(0), 3).shift.shape == (3, 8, 3)
