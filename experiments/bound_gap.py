@@ -28,16 +28,30 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _tune_tasks import controller  # noqa: E402
 
 
-def parse(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+def run_parser(doc: str, chunks: int, out: str) -> argparse.ArgumentParser:
+    """The arguments of the scripts that re-score a tune_gains.py run on the C engine."""
+    p = argparse.ArgumentParser(description=doc.split("\n")[0])
     p.add_argument("--run", required=True, help="a tune_gains.py output folder (results.json, <task>/*_params.json)")
     p.add_argument("--task", default=None, help="task of the run (default: its only one)")
+    p.add_argument("--n-envs", type=int, default=128)
+    p.add_argument("--chunks", type=int, default=chunks, help="test chunks of --n-envs (seeds 10000 + i)")
+    p.add_argument("--horizon", type=int, default=300)
+    p.add_argument("--out", default=out)
+    return p
+
+
+def open_run(a):
+    """``(run folder, results.json, task, space, score)`` of the parsed :func:`run_parser` arguments ``a``."""
+    run = Path(a.run)
+    res = json.loads((run / "results.json").read_text())
+    task = a.task or next(iter(res["tasks"]))
+    return (run, res, task) + c_engine_scorer(task, a.n_envs, a.chunks, a.horizon)
+
+
+def parse(argv=None):
+    p = run_parser(__doc__, 2, "out/bound_gap")
     p.add_argument("--gradient", default="adam", help="the gradient method whose answer is snapped")
     p.add_argument("--snap", type=float, default=0.05, help="snap elements with u < snap or u > 1 - snap")
-    p.add_argument("--n-envs", type=int, default=128)
-    p.add_argument("--chunks", type=int, default=2, help="test chunks of --n-envs (seeds 10000 + i)")
-    p.add_argument("--horizon", type=int, default=300)
-    p.add_argument("--out", default="out/bound_gap")
     return p.parse_args(argv)
 
 
@@ -87,10 +101,7 @@ def main(argv=None):
 
     from impedax import tuning
 
-    run = Path(a.run)
-    res = json.loads((run / "results.json").read_text())
-    task = a.task or next(iter(res["tasks"]))
-    space, score = c_engine_scorer(task, a.n_envs, a.chunks, a.horizon)
+    run, res, task, space, score = open_run(a)
 
     rows, t0 = {}, time.perf_counter()
     for f in sorted((run / task).glob("*_params.json")):

@@ -16,7 +16,6 @@ element ``i`` alone moved from ``A``'s value to ``C``'s (a scan of ``--element-p
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 import time
@@ -25,32 +24,31 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bound_gap import c_engine_scorer  # noqa: E402
+from bound_gap import open_run, run_parser  # noqa: E402
 
 
 def parse(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--run", required=True, help="a tune_gains.py output folder (results.json, <task>/*_params.json)")
-    p.add_argument("--task", default=None, help="task of the run (default: its only one)")
+    p = run_parser(__doc__, 1, "out/gain_slice")
     p.add_argument("--gradient", default="adam_proj", help="method of the answer A")
     p.add_argument("--blackbox", default="cmaes", help="method of the answer C")
     p.add_argument("--points", type=int, default=11, help="points on the line, ends included")
     p.add_argument("--element-points", type=int, default=6, help="points of each element's scan, ends included")
     p.add_argument("--min-du", type=float, default=0.1, help="elements moved alone: |u_A - u_C| above this")
-    p.add_argument("--n-envs", type=int, default=128)
-    p.add_argument("--chunks", type=int, default=1, help="test chunks of --n-envs (seeds 10000 + i)")
-    p.add_argument("--horizon", type=int, default=300)
-    p.add_argument("--out", default="out/gain_slice")
     return p.parse_args(argv)
 
 
 def element_names(space, gains) -> list[str]:
-    """A name per element of ``space.ravel`` (the gains pytree's leaf paths, indexed)."""
+    """A name per element of ``space.ravel`` (``stiffness[3]``, ...): the gains pytree's field paths where its
+    leaves line up with the unconstrained parameters', else the latter's paths."""
     import jax
 
+    flat = lambda t: jax.tree_util.tree_flatten_with_path(t)[0]  # noqa: E731
+    named, raw = flat(gains), flat(space.unconstrain(gains))
+    if [np.size(x) for _, x in named] != [np.size(x) for _, x in raw]:
+        named = raw
     names = []
-    for path, leaf in jax.tree_util.tree_flatten_with_path(space.unconstrain(gains))[0]:
-        base = jax.tree_util.keystr(path)
+    for path, leaf in named:
+        base = jax.tree_util.keystr(path).lstrip(".")
         size = int(np.size(leaf))
         names += [base] if size == 1 else [f"{base}[{i}]" for i in range(size)]
     return names
@@ -63,10 +61,7 @@ def main(argv=None):
 
     from impedax import tuning
 
-    run = Path(a.run)
-    res = json.loads((run / "results.json").read_text())
-    task = a.task or next(iter(res["tasks"]))
-    space, score = c_engine_scorer(task, a.n_envs, a.chunks, a.horizon)
+    run, _, task, space, score = open_run(a)
     load = lambda m: tuning.load_policy(run / task / f"{m}_params.json")[1]  # noqa: E731
     gA, gC = load(a.gradient), load(a.blackbox)
     tA, tC = (np.asarray(space.ravel(space.unconstrain(g)), float) for g in (gA, gC))
