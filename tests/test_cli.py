@@ -47,6 +47,7 @@ def test_version(capsys):
     (["tune", "--parallel"], "--parallel needs --truncate"),
     (["tune", "--parallel", "--truncate", "7", "--steps", "30"], "--truncate 7 must divide --steps 30"),
     (["tune", "--method", "cmaes", "--projected"], "--projected is for the gradient methods"),
+    (["tune", "--task", "wipe", "--dynamics-grad", "tree"], "--dynamics-grad tree: dynamics_grad='tree' cannot model: contacts"),
     (["demo", "--delta-tau-max", "0"], "--delta-tau-max: expected a finite number > 0"),
 ])
 def test_bad_arguments_exit_2(argv, msg, capsys):
