@@ -18,6 +18,10 @@ Cases (float32, batch ``--batch``):
 - ``step-damped`` / ``step-exact-cholesky``: one batched ``impedax.step`` (``ControllerConfig(n_joints=7)``);
 - ``grad-projector-damped`` / ``grad-projector-exact-cholesky``: the reverse pass of the projection
   (``jax.grad`` of the summed projected torque w.r.t. J and tau0);
+- ``grad-tree-period``: the tree's share of the reverse pass of one control period under
+  ``dynamics_grad="tree"`` (``impedax.sim.tree_grad``: ``TreeDynamics.sense`` then ``advance``, as the MJX
+  backend composes them; the Panda, a Cartesian spring on the measurement as the controller; the values the
+  backend takes from MJX are inputs);
 - ``mjx-step`` (``--mjx``): one closed-loop control step of the Panda Reach env on MJX
   (``impedax.sim.rollout`` with ``n_steps=1``; solver 1 / 4 line-search iterations, contacts off).
 
@@ -41,7 +45,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import _bench_common as bc  # noqa: E402
 
 CASES = ("projector-damped", "projector-exact-cholesky", "step-damped", "step-exact-cholesky",
-         "grad-projector-damped", "grad-projector-exact-cholesky")
+         "grad-projector-damped", "grad-projector-exact-cholesky", "grad-tree-period")
 _TRIVIAL = {"parameter", "constant", "get-tuple-element", "tuple", "bitcast", "after-all", "partition-id",
             "replica-id", "opt-barrier"}
 _LIBRARY = {"custom-call", "dot", "convolution", "fft", "triangular-solve", "cholesky"}
@@ -346,6 +350,8 @@ def build_case(case: str, batch: int):
 
     if case == "mjx-step":
         return _mjx_case(batch)
+    if case == "grad-tree-period":
+        return _tree_period_case(batch)
     kind, _, mode = case.partition("-")
     if kind == "grad":
         kind, _, mode = mode.partition("-")
@@ -387,6 +393,58 @@ def build_case(case: str, batch: int):
             return jax.lax.scan(body, t0, jnp.arange(steps, dtype=jnp.float32))[0]
         return run
     return f, (J, t0), scan
+
+
+def _tree_period_case(batch: int):
+    import copy
+
+    import jax
+    import jax.numpy as jnp
+    import mujoco
+    import numpy as np
+
+    import impedax.robots as robots
+    from impedax.linalg import small_sum
+    from impedax.sim.backend import Layout
+    from impedax.sim.tree_grad import TreeDynamics
+
+    robot = robots.load("panda")
+    m = copy.deepcopy(robot.model)
+    m.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_CONTACT)
+    layout = Layout.of(m, robot.arms, 1, m.opt.timestep, False)
+    td = TreeDynamics(layout)
+    A, n = layout.actuators.shape
+    rng = np.random.default_rng(0)
+    f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
+    q, v = f32(m.key_qpos[0] + 0.1 * rng.normal(size=(batch, m.nq))), f32(0.1 * rng.normal(size=(batch, m.nv)))
+    damping, wrench = f32(np.tile(m.dof_damping, (batch, 1))), jnp.zeros((batch, A, 6), jnp.float32)
+    held, ctrl = jnp.zeros((1, batch, m.nv), jnp.float32), jnp.zeros((batch, m.nu), jnp.float32)
+
+    # the values the backend takes from MJX, as inputs (their computation is MJX's, not counted here)
+    def values(q, v):
+        raw_v = td.fields(q, v)
+        tau0 = jnp.zeros((batch, A, n), jnp.float32)
+        return raw_v, td.measure_from(raw_v, q, v), td.transition(q, v, tau0, wrench, None, damping, held, ctrl)
+    raw_v, meas_v, next_v = jax.jit(values)(q, v)
+
+    def loss(k, q, v, raw_v, meas_v, next_v):
+        raw, meas = td.sense(q, v, None, raw_v, meas_v)
+        # a Cartesian spring and joint damping: tau = -k J_p^T p - k dq (elementwise: no dot)
+        tau = -k * (small_sum(meas.jacobian[..., :3, :] * meas.position[..., :, None], -2) + meas.dq)
+        qp, qv = td.advance(raw, q, v, tau, wrench, None, damping, held, ctrl, next_v)
+        return small_sum(small_sum(qp ** 2, -1) + small_sum(qv ** 2, -1), 0)
+
+    f = jax.grad(loss, argnums=(0, 1, 2))
+
+    def scan(steps):
+        def run(k, q, v, *values):
+            def body(carry, _):
+                q, v = carry
+                _, gq, gv = f(k, q, v, *values)
+                return (q - 1e-6 * gq, v - 1e-6 * gv), None
+            return jax.lax.scan(body, (q, v), None, length=steps)[0]
+        return run
+    return f, (jnp.float32(50.0), q, v, raw_v, meas_v, next_v), scan
 
 
 def _mjx_case(batch: int):

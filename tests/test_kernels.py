@@ -19,6 +19,10 @@ CEILINGS = {
     "projector-exact-cholesky": dict(kernels=27, library_calls=0, while_loops=0, other_unfused=0),
     "step-exact-cholesky": dict(kernels=74, library_calls=0, while_loops=0, other_unfused=2),
     "grad-projector-exact-cholesky": dict(kernels=40, library_calls=0, while_loops=0, other_unfused=0),
+    # the tree's share of one period's reverse pass with dynamics_grad="tree" (session 12): 507 kernels / 7 library
+    # calls (6 YNNPACK reduces from transposed broadcasts, 1 batched dot of flange_xfrc); 761 kernels when the
+    # measurement and the transition differentiated the tree's fields each (the version before the shared node)
+    "grad-tree-period": dict(kernels=530, library_calls=7, while_loops=0, other_unfused=8),
 }
 
 

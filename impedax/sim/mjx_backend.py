@@ -166,7 +166,7 @@ class MJXBackend:
 
     def _step_tree_grad(self, physics, model, control, inputs):
         """:meth:`step` with MJX's values and :mod:`impedax.sim.tree_grad`'s derivatives."""
-        from impedax.sim.tree_grad import TreeDynamics, surrogate
+        from impedax.sim.tree_grad import TreeDynamics
 
         td = self.__dict__.get("_tree_dynamics")
         if td is None:
@@ -176,13 +176,11 @@ class MJXBackend:
         inertial = (model.body_mass, model.body_ipos, model.body_inertia) if model.randomized else None
         dx = jax.vmap(self._sense)(ph, mp)
         q, v = physics.qpos, physics.qvel
-        # one node for what both read of the state: its reverse pass is the tree's, once per period
-        raw = surrogate(td.fields, td.fields_of_mjx(self.mjx_model, dx), (q, v, inertial))
-        meas = surrogate(td.measure_from, jax.vmap(self.measure)(dx), (raw, q, v))
+        raw, meas = td.sense(q, v, inertial, td.fields_of_mjx(self.mjx_model, dx), jax.vmap(self.measure)(dx))
         tau, wrench, inputs, out = control(meas, inputs)
         new, cf, held = jax.vmap(self._actuate)(dx, mp, sg(tau), sg(wrench))
-        qpos, qvel = surrogate(td.transition_from, (new.qpos, new.qvel),
-                               (raw, q, v, tau, wrench, inertial, model.dof_damping, jnp.swapaxes(held, 0, 1), dx.ctrl))
+        qpos, qvel = td.advance(raw, q, v, tau, wrench, inertial, model.dof_damping, jnp.swapaxes(held, 0, 1), dx.ctrl,
+                                (new.qpos, new.qvel))
         return new.replace(qpos=qpos, qvel=qvel), cf, inputs, out
 
     def contact_force(self, physics):

@@ -146,6 +146,19 @@ class TreeDynamics:
             self._hinge, self._moves))
         return measure_frames(self.layout, dict(raw, qpos=qpos, qvel=qvel), jacp, jacr)
 
+    def sense(self, qpos, qvel, inertial, fields_value, measurement_value):
+        """``(raw, measurement)``: the given values (another engine's :data:`FIELDS` and measurements at ``qpos``,
+        ``qvel``) with the tree's derivatives; ``raw`` is one node, to be passed on to :meth:`advance` so that
+        the reverse pass differentiates the tree's fields at this state once."""
+        raw = surrogate(self.fields, fields_value, (qpos, qvel, inertial))
+        return raw, surrogate(self.measure_from, measurement_value, (raw, qpos, qvel))
+
+    def advance(self, raw, qpos, qvel, tau, wrench, inertial, damping, qfrc_constraint, ctrl, value):
+        """``value`` (another engine's ``(qpos', qvel')`` after the period) with the derivatives of
+        :meth:`transition_from` at ``raw`` (from :meth:`sense`) and the other arguments."""
+        return surrogate(self.transition_from, value,
+                         (raw, qpos, qvel, tau, wrench, inertial, damping, qfrc_constraint, ctrl))
+
     def transition_from(self, first, qpos, qvel, tau, wrench, inertial, damping, qfrc_constraint, ctrl):
         """:meth:`transition` with the :data:`FIELDS` ``first`` at ``(qpos, qvel)`` given (its first substep's)."""
         return self.transition(qpos, qvel, tau, wrench, inertial, damping, qfrc_constraint, ctrl, first=first)
