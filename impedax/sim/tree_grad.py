@@ -171,8 +171,10 @@ class TreeDynamics:
         L, h = self.layout, self.timestep
         dtype = qpos.dtype
         qfrc_constraint, ctrl = jax.lax.stop_gradient((jnp.asarray(qfrc_constraint), jnp.asarray(ctrl)))  # held
-        ctrl = ctrl.at[:, L.actuators.ravel()].set(tau.reshape(tau.shape[0], -1).astype(dtype))
-        force = jnp.clip(jnp.clip(ctrl, self._ctrl_lo, self._ctrl_hi) * self._gain, self._force_lo, self._force_hi)
+        ctrl = ctrl.astype(dtype).at[:, L.actuators.ravel()].set(tau.reshape(tau.shape[0], -1).astype(dtype))
+        c = lambda x: jnp.asarray(x, dtype)  # noqa: E731  (the model's constants in the state's dtype)
+        force = jnp.clip(jnp.clip(ctrl, c(self._ctrl_lo), c(self._ctrl_hi)) * c(self._gain), c(self._force_lo),
+                         c(self._force_hi))
         qfrc_act = jnp.zeros_like(qvel).at[:, self._act_dof].add(force)
         xfrc = None
         for s in range(self.substeps):
