@@ -34,6 +34,16 @@ def mjx_module():
     return mjx
 
 
+DYNAMICS_GRADS = ("mjx", "tree")  # the values of MJXBackend.dynamics_grad
+
+
+def check_dynamics_grad(value: str) -> str:
+    """``value`` if it is one of :data:`DYNAMICS_GRADS`, else ``ValueError``."""
+    if value not in DYNAMICS_GRADS:
+        raise ValueError(f"dynamics_grad must be one of {DYNAMICS_GRADS}, got {value!r}")
+    return value
+
+
 class MJXBackend:
     """MuJoCo MJX (``impl="jax"`` needed for gradients); see the module docstring."""
 
@@ -154,10 +164,8 @@ class MJXBackend:
         return dx.replace(qacc=qacc, qfrc_constraint=qfrc, _impl=dx._impl.replace(efc_force=efc))
 
     def step(self, physics, model, control, inputs):
-        if self.dynamics_grad == "tree":
+        if check_dynamics_grad(self.dynamics_grad) == "tree":
             return self._step_tree_grad(physics, model, control, inputs)
-        if self.dynamics_grad != "mjx":
-            raise ValueError(f"dynamics_grad must be 'mjx' or 'tree', got {self.dynamics_grad!r}")
         dx = jax.vmap(self._sense)(physics, model)
         meas = jax.vmap(self.measure)(dx)
         tau, wrench, inputs, out = control(meas, inputs)

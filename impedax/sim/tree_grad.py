@@ -116,7 +116,6 @@ class TreeDynamics:
         self._force_lo = np.where(m.actuator_forcelimited, m.actuator_forcerange[:, 0], -np.inf)
         self._force_hi = np.where(m.actuator_forcelimited, m.actuator_forcerange[:, 1], np.inf)
         self.timestep, self.substeps = float(m.opt.timestep), int(layout.substeps)
-        self._damping = np.asarray(m.dof_damping, float)
 
     def fields(self, qpos, qvel, inertial=None) -> dict:
         """The tree's :data:`FIELDS` at ``qpos`` (B, nq), ``qvel`` (B, nv) (MuJoCo's names and layouts, B

@@ -71,8 +71,9 @@ def make_env(robot, task=None, controller: Optional[ix.ControllerConfig] = None,
     ``dynamics_grad``: ``"mjx"`` (MJX's own derivatives) or ``"tree"`` (MJX's values with the derivatives of
     :mod:`impedax.tree`'s smooth dynamics, constraint forces held: a smaller reverse program; free space only,
     :mod:`impedax.sim.tree_grad`)."""
-    if dynamics_grad not in ("mjx", "tree"):
-        raise ValueError(f"dynamics_grad must be 'mjx' or 'tree', got {dynamics_grad!r}")
+    from impedax.sim.mjx_backend import check_dynamics_grad
+
+    check_dynamics_grad(dynamics_grad)
     cls = FilterEnv if tune_filters else Env
     env = cls(robot, controller=controller, task=task, backend="mjx", impl="jax", solver_iterations=1,
               ls_iterations=ls_iterations, **kwargs)
