@@ -34,7 +34,7 @@ def mjx_module():
     return mjx
 
 
-DYNAMICS_GRADS = ("mjx", "tree")  # the values of MJXBackend.dynamics_grad
+DYNAMICS_GRADS = ("mjx", "tree", "tree_constraints")  # the values of MJXBackend.dynamics_grad
 
 
 def check_dynamics_grad(value: str) -> str:
@@ -59,7 +59,8 @@ class MJXBackend:
     #: Whose derivatives reverse mode takes (set before the env's first compile): ``"mjx"`` differentiates MJX
     #: itself; ``"tree"`` keeps MJX's values and takes the derivatives of :mod:`impedax.tree`'s measurement and
     #: transition at the same inputs (:mod:`impedax.sim.tree_grad`: a much smaller reverse program; constraint
-    #: forces held, like ``"straight_through"``; free space only).
+    #: forces held, like ``"straight_through"``; free space only); ``"tree_constraints"`` also differentiates the
+    #: constraint solve (contacts, limits, frictionloss) on MJX's active set (:mod:`impedax.sim.constraint_grad`).
     dynamics_grad = "mjx"
 
     def __init__(self, layout: Layout, impl: str = "jax"):
@@ -132,6 +133,7 @@ class MJXBackend:
         dx = mjx.fwd_acceleration(mxi, dx)
         dx = dx.replace(qacc=dx.qacc_smooth) if dx._impl.efc_J.size == 0 else self._solve(mxi, dx)
         held = [dx.qfrc_constraint]  # each physics step's constraint force (the tree's transition holds them)
+        first_force = dx._impl.efc_force  # the period's first solve (the rows' model is built on it)
         integ = mxi.opt.integrator
         if integ == mujoco.mjtIntegrator.mjINT_EULER:
             dx = mjx.euler(mxi, dx)
@@ -144,7 +146,7 @@ class MJXBackend:
         for _ in range(L.substeps - 1):
             dx = mjx.step(mxi, dx)
             held.append(dx.qfrc_constraint)
-        return dx, self._contact_force_one(dx), jnp.stack(held)
+        return dx, self._contact_force_one(dx), jnp.stack(held), first_force
 
     def _solve(self, mxi, dx):
         """``mjx.solve`` with the reverse-mode treatment :attr:`solver_grad`; its outputs are tagged
@@ -164,21 +166,23 @@ class MJXBackend:
         return dx.replace(qacc=qacc, qfrc_constraint=qfrc, _impl=dx._impl.replace(efc_force=efc))
 
     def step(self, physics, model, control, inputs):
-        if check_dynamics_grad(self.dynamics_grad) == "tree":
+        if check_dynamics_grad(self.dynamics_grad) != "mjx":
             return self._step_tree_grad(physics, model, control, inputs)
         dx = jax.vmap(self._sense)(physics, model)
         meas = jax.vmap(self.measure)(dx)
         tau, wrench, inputs, out = control(meas, inputs)
-        dx, cf, _ = jax.vmap(self._actuate)(dx, model, tau, wrench)
+        dx, cf, _, _ = jax.vmap(self._actuate)(dx, model, tau, wrench)
         return dx, cf, inputs, out
 
     def _step_tree_grad(self, physics, model, control, inputs):
         """:meth:`step` with MJX's values and :mod:`impedax.sim.tree_grad`'s derivatives."""
         from impedax.sim.tree_grad import TreeDynamics
 
-        td = self.__dict__.get("_tree_dynamics")
+        constraints = self.dynamics_grad == "tree_constraints"
+        cache = self.__dict__.setdefault("_tree_dynamics", {})
+        td = cache.get(constraints)
         if td is None:
-            td = self._tree_dynamics = TreeDynamics(self.layout)
+            td = cache[constraints] = TreeDynamics(self.layout, constraints)
         sg = jax.lax.stop_gradient
         ph, mp = sg(physics), sg(model)
         inertial = (model.body_mass, model.body_ipos, model.body_inertia) if model.randomized else None
@@ -186,9 +190,22 @@ class MJXBackend:
         q, v = physics.qpos, physics.qvel
         raw, meas = td.sense(q, v, inertial, td.fields_of_mjx(self.mjx_model, dx), jax.vmap(self.measure)(dx))
         tau, wrench, inputs, out = control(meas, inputs)
-        new, cf, held = jax.vmap(self._actuate)(dx, mp, sg(tau), sg(wrench))
-        qpos, qvel = td.advance(raw, q, v, tau, wrench, inertial, model.dof_damping, jnp.swapaxes(held, 0, 1), dx.ctrl,
-                                (new.qpos, new.qvel))
+        new, cf, held, first_force = jax.vmap(self._actuate)(dx, mp, sg(tau), sg(wrench))
+        held = jnp.swapaxes(held, 0, 1)
+        if not constraints or dx._impl.efc_J.shape[1] == 0:
+            qpos, qvel = td.advance(raw, q, v, tau, wrench, inertial, model.dof_damping, held, dx.ctrl,
+                                    (new.qpos, new.qvel))
+            return new.replace(qpos=qpos, qvel=qvel), cf, inputs, out
+        from impedax.sim import constraint_grad
+
+        m = self.layout.model
+        rows = jax.vmap(lambda d, f: constraint_grad.rows_of_mjx(m, d, f))(dx, first_force)
+        qpos, qvel, efc = td.advance(raw, q, v, tau, wrench, inertial, model.dof_damping, held, dx.ctrl,
+                                     (new.qpos, new.qvel, new._impl.efc_force), rows)
+        if self.layout.contacts:  # the table force: MJX's value, the row forces' derivative (straight through)
+            w = jax.vmap(lambda d: constraint_grad.contact_weights(self.layout, d))(new)
+            model_cf = jnp.einsum("br,bra->ba", efc, w)
+            cf = cf + (model_cf - sg(model_cf))
         return new.replace(qpos=qpos, qvel=qvel), cf, inputs, out
 
     def contact_force(self, physics):

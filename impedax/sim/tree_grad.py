@@ -37,6 +37,7 @@ import numpy as np
 from impedax import tree as tree_mod
 from impedax.linalg import cholesky_solve, small_sum
 from impedax.measure import _static_joint_info, jacobian_from_axes
+from impedax.sim import constraint_grad
 from impedax.sim.backend import Layout, flange_xfrc, measure_frames
 
 # what the measurement and the transition read of a state (MuJoCo's names; ``xmat`` flat (..., nbody, 9), ``mass``
@@ -47,11 +48,15 @@ _EULER = int(mujoco.mjtIntegrator.mjINT_EULER)
 _IMPLICITFAST = int(mujoco.mjtIntegrator.mjINT_IMPLICITFAST)
 
 
-def check_model(layout: Layout) -> None:
-    """Raise ``ValueError`` naming what the tree's transition does not model in ``layout.model``."""
+def check_model(layout: Layout, constraints: bool = False) -> None:
+    """Raise ``ValueError`` naming what the tree's transition does not model in ``layout.model``;
+    ``constraints``: with the constraint solve's linear model (:mod:`impedax.sim.constraint_grad`: contacts
+    allowed, what that model does not cover refused)."""
     m, bad = layout.model, []
-    if layout.contacts and not m.opt.disableflags & int(mujoco.mjtDisableBit.mjDSBL_CONTACT):
-        bad.append("contacts (build the env with contacts=False)")
+    if constraints:
+        bad += constraint_grad.check_model(m)
+    elif layout.contacts and not m.opt.disableflags & int(mujoco.mjtDisableBit.mjDSBL_CONTACT):
+        bad.append("contacts (build the env with contacts=False, or use dynamics_grad='tree_constraints')")
     if int(m.opt.integrator) not in (_EULER, _IMPLICITFAST):
         bad.append(f"integrator {mujoco.mjtIntegrator(m.opt.integrator).name} (Euler and implicitfast only)")
     if m.opt.disableflags & int(mujoco.mjtDisableBit.mjDSBL_EULERDAMP) and np.any(m.dof_damping > 0):
@@ -68,7 +73,8 @@ def check_model(layout: Layout) -> None:
                 or int(m.actuator_biastype[i]) != 0):
             bad.append(f"actuator {mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_ACTUATOR, i) or i} (joint motors only)")
     if bad:
-        raise ValueError("dynamics_grad='tree' cannot model: " + "; ".join(bad))
+        raise ValueError(f"dynamics_grad='{'tree_constraints' if constraints else 'tree'}' cannot model: "
+                         + "; ".join(bad))
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(0,))
@@ -93,8 +99,8 @@ surrogate.defvjp(_surrogate_fwd, _surrogate_bwd)
 class TreeDynamics:
     """The tree's measurement and transition of a :class:`~impedax.sim.backend.Layout` (batched, B leading)."""
 
-    def __init__(self, layout: Layout):
-        check_model(layout)
+    def __init__(self, layout: Layout, constraints: bool = False):
+        check_model(layout, constraints)
         m = layout.model
         self.layout, self.tree = layout, tree_mod.from_mjmodel(m)
         info = [_static_joint_info(m.jnt_type, m.dof_jntid, m.jnt_bodyid, m.body_parentid, int(m.site_bodyid[s]), d)
@@ -152,21 +158,28 @@ class TreeDynamics:
         raw = surrogate(self.fields, fields_value, (qpos, qvel, inertial))
         return raw, surrogate(self.measure_from, measurement_value, (raw, qpos, qvel))
 
-    def advance(self, raw, qpos, qvel, tau, wrench, inertial, damping, qfrc_constraint, ctrl, value):
-        """``value`` (another engine's ``(qpos', qvel')`` after the period) with the derivatives of
-        :meth:`transition_from` at ``raw`` (from :meth:`sense`) and the other arguments."""
+    def advance(self, raw, qpos, qvel, tau, wrench, inertial, damping, qfrc_constraint, ctrl, value, rows=None):
+        """``value`` (another engine's ``(qpos', qvel')`` after the period, or ``(qpos', qvel', efc_force)`` with
+        ``rows``) with the derivatives of :meth:`transition_from` at ``raw`` (from :meth:`sense`) and the other
+        arguments."""
         return surrogate(self.transition_from, value,
-                         (raw, qpos, qvel, tau, wrench, inertial, damping, qfrc_constraint, ctrl))
+                         (raw, qpos, qvel, tau, wrench, inertial, damping, qfrc_constraint, ctrl, rows))
 
-    def transition_from(self, first, qpos, qvel, tau, wrench, inertial, damping, qfrc_constraint, ctrl):
+    def transition_from(self, first, qpos, qvel, tau, wrench, inertial, damping, qfrc_constraint, ctrl, rows=None):
         """:meth:`transition` with the :data:`FIELDS` ``first`` at ``(qpos, qvel)`` given (its first substep's)."""
-        return self.transition(qpos, qvel, tau, wrench, inertial, damping, qfrc_constraint, ctrl, first=first)
+        return self.transition(qpos, qvel, tau, wrench, inertial, damping, qfrc_constraint, ctrl, first=first,
+                               rows=rows)
 
-    def transition(self, qpos, qvel, tau, wrench, inertial, damping, qfrc_constraint, ctrl, first=None):
+    def transition(self, qpos, qvel, tau, wrench, inertial, damping, qfrc_constraint, ctrl, first=None, rows=None):
         """``(qpos', qvel')`` after one control period: ``tau`` (B, A, n) [Nm] on the arms' actuators (the other
         actuators at ``ctrl`` (B, nu)), ``wrench`` (B, A, 6) at the flange sites in the root frames [N, Nm],
         ``damping`` (B, nv) [Nm s/rad], ``qfrc_constraint`` (substeps, B, nv) held constraint forces; ``first``:
-        the :data:`FIELDS` at ``(qpos, qvel)`` if known (else computed)."""
+        the :data:`FIELDS` at ``(qpos, qvel)`` if known (else computed).
+
+        ``rows``: a batch of :class:`impedax.sim.constraint_grad.Rows` (B leading; the period's first substep's):
+        the constraint forces then keep their held values but take the derivatives of the solve's linear model on
+        its active set at every substep's state and forces, and ``(qpos', qvel', efc_force)`` is returned,
+        ``efc_force`` (B, nefc) the last substep's row forces [N, Nm]."""
         L, h = self.layout, self.timestep
         dtype = qpos.dtype
         qfrc_constraint, ctrl = jax.lax.stop_gradient((jnp.asarray(qfrc_constraint), jnp.asarray(ctrl)))  # held
@@ -187,8 +200,13 @@ class TreeDynamics:
                 f["xipos"][:, L.flange_bodies], self._dof_hinge, self._flange_moves)
             qfrc_xfrc = small_sum(small_sum(jacp * xfrc[:, :, None, :3] + jacr * xfrc[:, :, None, 3:], -1), 1)
             qfrc_smooth = qfrc_act - damping * qvel + qfrc_xfrc - f["qfrc_bias"]
+            qfrc_c = qfrc_constraint[s]
+            if rows is not None:  # the held value, the linear model's derivative (straight through)
+                force = jax.vmap(constraint_grad.efc_force)(rows, qpos, qvel, f["mass"], qfrc_smooth)
+                model = small_sum(rows.J * force[:, :, None], 1)
+                qfrc_c = qfrc_c + (model - jax.lax.stop_gradient(model))
             m_hat = f["mass"] + h * jax.vmap(jnp.diag)(damping)  # damping implicit (Euler and implicitfast)
-            qacc = jax.vmap(cholesky_solve)(m_hat, qfrc_smooth + qfrc_constraint[s])
+            qacc = jax.vmap(cholesky_solve)(m_hat, qfrc_smooth + qfrc_c)
             qvel = qvel + h * qacc
             qpos = qpos + h * qvel
-        return qpos, qvel
+        return (qpos, qvel) if rows is None else (qpos, qvel, force)

@@ -65,23 +65,31 @@ class FilterEnv(Env):
 
 
 def make_env(robot, task=None, controller: Optional[ix.ControllerConfig] = None, tune_filters: bool = False,
-             ls_iterations: int = 4, dynamics_grad: str = "mjx", **kwargs) -> Env:
-    """An MJX env that reverse-mode can pass through: ``impl="jax"``, one solver iteration (no
-    ``while_loop``), a fixed-length line search of ``ls_iterations``. ``tune_filters``: a :class:`FilterEnv`.
-    ``dynamics_grad``: ``"mjx"`` (MJX's own derivatives) or ``"tree"`` (MJX's values with the derivatives of
-    :mod:`impedax.tree`'s smooth dynamics, constraint forces held: a smaller reverse program; free space only,
-    :mod:`impedax.sim.tree_grad`)."""
+             ls_iterations: int = 4, dynamics_grad: str = "mjx", solver_iterations: Optional[int] = None,
+             **kwargs) -> Env:
+    """An MJX env that reverse-mode can pass through: ``impl="jax"``, a fixed-length line search of
+    ``ls_iterations``. ``tune_filters``: a :class:`FilterEnv`. ``dynamics_grad`` (``MJXBackend.dynamics_grad``):
+    ``"mjx"`` (MJX's own derivatives: one solver iteration, as MJX's multi-iteration solver is a
+    ``while_loop``), ``"tree"`` (MJX's values with the derivatives of :mod:`impedax.tree`'s smooth dynamics,
+    constraint forces held: a smaller reverse program; free space only, :mod:`impedax.sim.tree_grad`) or
+    ``"tree_constraints"`` (also the constraint solve's derivatives on its active set: contacts,
+    :mod:`impedax.sim.constraint_grad`). With the tree's derivatives MJX's solver is not differentiated, so
+    ``solver_iterations`` may be more than 1 (default 1 for every choice)."""
     from impedax.sim.mjx_backend import check_dynamics_grad
 
     check_dynamics_grad(dynamics_grad)
+    iterations = 1 if solver_iterations is None else int(solver_iterations)
+    if dynamics_grad == "mjx" and iterations != 1:
+        raise ValueError("dynamics_grad='mjx' needs solver_iterations=1 (MJX's multi-iteration solver is a "
+                         "while_loop, which reverse mode cannot differentiate)")
     cls = FilterEnv if tune_filters else Env
-    env = cls(robot, controller=controller, task=task, backend="mjx", impl="jax", solver_iterations=1,
+    env = cls(robot, controller=controller, task=task, backend="mjx", impl="jax", solver_iterations=iterations,
               ls_iterations=ls_iterations, **kwargs)
-    if dynamics_grad == "tree":
+    if dynamics_grad != "mjx":
         from impedax.sim.tree_grad import check_model
 
-        check_model(env.layout)  # refused now, not at the first trace
-        env.engine.dynamics_grad = "tree"
+        check_model(env.layout, constraints=dynamics_grad == "tree_constraints")  # refused now, not when traced
+        env.engine.dynamics_grad = dynamics_grad
     return env
 
 
@@ -91,7 +99,7 @@ def check_differentiable(env: Env):
         raise ValueError("gradients need backend='mjx' (the C engine is not differentiable)")
     if env.impl != "jax":
         raise ValueError(f"gradients need MJX impl='jax', got {env.impl!r}")
-    if env.model.opt.iterations != 1:
+    if env.model.opt.iterations != 1 and getattr(env.engine, "dynamics_grad", "mjx") == "mjx":
         raise ValueError("gradients need solver_iterations=1 (MJX's multi-iteration solver is a while_loop, "
                          "which reverse mode cannot differentiate); build the env with impedax.tuning.make_env")
 

@@ -1,0 +1,180 @@
+"""MuJoCo's soft-constraint forces as a differentiable function of the state, on the solver's active set.
+
+``dynamics_grad="tree_constraints"`` (:mod:`impedax.sim.tree_grad`) keeps MJX's values and takes the
+derivatives of the constraint forces (contacts, joint limits, joint frictionloss) from this linear model
+instead of holding them. MuJoCo's constraint solver minimises a convex cost whose every row is quadratic in
+the row's acceleration ``jar = J qacc - aref`` inside a zone and linear (force constant) outside it
+(docs, *Computation*: soft constraints). On the rows that MJX's solution puts in the quadratic zone ``Q``
+(contacts and limits with a positive force, frictionloss rows below their saturation; pyramidal cones) the
+solution is the linear system
+
+    (J_Q M^-1 J_Q^T + R_Q) f_Q = aref_Q - J_Q M^-1 (qfrc_smooth + J_S^T f_S),
+
+the other rows' forces ``f_S`` held. Its derivatives with respect to the state and the applied forces are
+those of MuJoCo's converged solve wherever a small change keeps the active set. The rows' quantities are
+MuJoCo's (from MJX's ``efc_*`` arrays at the period's start, and the model's ``solref``/``solimp``):
+
+- reference acceleration ``aref = -B J qvel - K imp(r) r``, ``r = pos - margin`` (``K, B`` from ``solref``
+  with ``dmax = solimp[1]``, the time constant floored at twice the timestep as MuJoCo's ``refsafe`` does);
+- regulariser ``R = (1 - imp) / imp * diagApprox`` (``diagApprox`` held at MJX's ``R``);
+- the distance ``r`` linearised in the joint positions along the row's distance Jacobian (a contact's normal
+  row; a limit's own row; none for frictionloss), ``imp`` MuJoCo's impedance curve at ``r``.
+
+Held (no derivative): the Jacobians ``J`` (their change with the configuration is second order in the
+displacement times the force), the contact frames and the active set. Refused (:func:`check_model`):
+elliptic cones, noslip iterations, and joints whose ``qpos`` is not their ``qvel``'s integral (free/ball).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+
+from impedax.linalg import cholesky_solve
+
+_FRICTION = (int(mujoco.mjtConstraint.mjCNSTR_FRICTION_DOF), int(mujoco.mjtConstraint.mjCNSTR_FRICTION_TENDON))
+_CONTACT = (int(mujoco.mjtConstraint.mjCNSTR_CONTACT_FRICTIONLESS), int(mujoco.mjtConstraint.mjCNSTR_CONTACT_PYRAMIDAL))
+_PYRAMIDAL = int(mujoco.mjtConstraint.mjCNSTR_CONTACT_PYRAMIDAL)
+_LIMIT = (int(mujoco.mjtConstraint.mjCNSTR_LIMIT_JOINT),)
+_MINIMP, _MAXIMP = 1e-4, 0.9999  # MuJoCo's mjMINIMP, mjMAXIMP
+
+
+def check_model(m: mujoco.MjModel) -> list:
+    """What this module's linear model of the constraint solve does not cover in ``m`` (a list of reasons)."""
+    bad = []
+    if int(m.opt.cone) == int(mujoco.mjtCone.mjCONE_ELLIPTIC):
+        bad.append("elliptic friction cones (pyramidal only)")
+    if int(m.opt.noslip_iterations):
+        bad.append("noslip iterations")
+    if m.nq != m.nv or np.any(np.isin(m.jnt_type, (int(mujoco.mjtJoint.mjJNT_FREE), int(mujoco.mjtJoint.mjJNT_BALL)))):
+        bad.append("free or ball joints (hinge and slide joints only)")
+    return bad
+
+
+class Rows(NamedTuple):
+    """MJX's constraint rows of one env at a period's start (held: no derivative flows into them).
+
+    nefc rows, nv dofs: ``J`` (nefc, nv) row Jacobians; ``J_dist`` (nefc, nv) Jacobian of each row's distance
+    ``r`` in ``qvel`` space (zero for frictionloss rows); ``r0`` (nefc,) ``pos - margin`` [m or rad];
+    ``k``, ``b`` (nefc,) ``solref``'s stiffness and damping [1/s^2, 1/s] (``aref = -b J qvel - k imp r``);
+    ``solimp`` (nefc, 5); ``reg0`` (nefc,) MJX's regulariser ``R = 1/efc_D`` and ``ratio0`` its
+    ``(1 - imp) / imp`` at ``r0``; ``active`` (nefc,) rows in the quadratic zone; ``force`` (nefc,) MJX's
+    solution [N, Nm]; ``qpos0`` (nq,) where ``r0`` was taken."""
+
+    J: jax.Array
+    J_dist: jax.Array
+    r0: jax.Array
+    k: jax.Array
+    b: jax.Array
+    solimp: jax.Array
+    reg0: jax.Array
+    ratio0: jax.Array
+    active: jax.Array
+    force: jax.Array
+    qpos0: jax.Array
+
+
+def impedance(r, solimp):
+    """MuJoCo's constraint impedance ``d(r)`` (``solimp = (dmin, dmax, width, midpoint, power)``), elementwise."""
+    dmin, dmax, width, mid, power = (jnp.clip(solimp[..., 0], _MINIMP, _MAXIMP), jnp.clip(solimp[..., 1], _MINIMP, _MAXIMP),
+                                     solimp[..., 2], jnp.clip(solimp[..., 3], _MINIMP, _MAXIMP),
+                                     jnp.maximum(solimp[..., 4], 1.0))
+    x = jnp.clip(jnp.abs(r) / jnp.where(width > 0, width, 1.0), 0.0, 1.0)
+    lo = x ** power / mid ** (power - 1)
+    hi = 1.0 - (1.0 - x) ** power / (1.0 - mid) ** (power - 1)
+    y = jnp.where(x <= mid, lo, hi)
+    y = jnp.where(width > 0, y, 1.0)  # no width: dmax everywhere
+    return dmin + y * (dmax - dmin)
+
+
+def _ratio(imp):
+    return (1.0 - imp) / imp
+
+
+def rows_of_mjx(m: mujoco.MjModel, dx, efc_force) -> Rows:
+    """:class:`Rows` of one env from its ``mjx.Data`` ``dx`` after ``fwd_position``/``fwd_velocity`` (the rows
+    at the period's start) and the solver's ``efc_force`` of that period (nefc,). Rows are matched to their
+    parameters at run time (a contact row by its contact's ``efc_address``, a frictionloss or limit row by the
+    dof its Jacobian selects), not by MJX's row order."""
+    impl = dx._impl
+    J, typ = impl.efc_J, impl.efc_type
+    nefc = J.shape[0]
+    dtype = J.dtype
+    sg = jax.lax.stop_gradient
+    c = lambda x: jnp.asarray(x, dtype)  # noqa: E731
+    dof = jnp.argmax(jnp.abs(J), axis=1)
+    rows = jnp.arange(nefc)
+    is_fric = jnp.isin(typ, jnp.asarray(_FRICTION))
+    is_contact = jnp.isin(typ, jnp.asarray(_CONTACT))
+    solref = jnp.where(is_fric[:, None], c(m.dof_solref)[dof], c(m.jnt_solref)[jnp.asarray(m.dof_jntid)[dof]])
+    solimp = jnp.where(is_fric[:, None], c(m.dof_solimp)[dof], c(m.jnt_solimp)[jnp.asarray(m.dof_jntid)[dof]])
+    J_dist = jnp.where(is_fric[:, None], 0.0, J)
+    con = impl.contact
+    if np.size(con.dim):
+        dim, addr = jnp.asarray(con.dim), jnp.asarray(con.efc_address)
+        n_rows = jnp.where(dim == 1, 1, 2 * (dim - 1))  # pyramidal: two edges per friction direction
+        member = (rows[:, None] >= addr[None]) & (rows[:, None] < (addr + n_rows)[None])
+        ci = jnp.argmax(member, axis=1)
+        solref = jnp.where(is_contact[:, None], con.solref[ci].astype(dtype), solref)
+        solimp = jnp.where(is_contact[:, None], con.solimp[ci].astype(dtype), solimp)
+        first = jnp.clip(addr[ci], 0, nefc - 1)
+        second = jnp.clip(first + 1, 0, nefc - 1)
+        normal = jnp.where(((typ == _PYRAMIDAL) & (dim[ci] > 1))[:, None], 0.5 * (J[first] + J[second]), J)
+        J_dist = jnp.where(is_contact[:, None], normal, J_dist)
+    dmax = jnp.clip(solimp[:, 1], _MINIMP, _MAXIMP)
+    tc = solref[:, 0]
+    if not m.opt.disableflags & int(mujoco.mjtDisableBit.mjDSBL_REFSAFE):
+        tc = jnp.where(tc > 0, jnp.maximum(tc, 2.0 * float(m.opt.timestep)), tc)
+    k = jnp.where(tc > 0, 1.0 / (dmax * tc * solref[:, 1]) ** 2, -solref[:, 0] / dmax ** 2)
+    b = jnp.where(tc > 0, 2.0 / (dmax * tc), -solref[:, 1] / dmax)
+    r0 = jnp.where(is_fric, 0.0, impl.efc_pos - impl.efc_margin)
+    D = impl.efc_D
+    force = efc_force
+    floss = impl.efc_frictionloss
+    active = jnp.where(is_fric, (jnp.abs(force) < floss * (1 - 1e-5)) & (floss > 0), force > 0) & (D > 0)
+    reg0 = 1.0 / jnp.where(D > 0, D, 1.0)
+    return sg(Rows(J, J_dist, r0, k, b, solimp, reg0, _ratio(impedance(r0, solimp)), active, force, dx.qpos))
+
+
+def efc_force(rows: Rows, qpos, qvel, mass, qfrc_smooth):
+    """(nefc,) constraint forces of one env [N, Nm] from the linear model of the solve on ``rows.active``:
+    ``qpos`` (nq,), ``qvel`` (nv,), ``mass`` (nv, nv) joint-space inertia, ``qfrc_smooth`` (nv,) every
+    unconstrained generalized force (actuators, passive, applied, minus bias) [Nm]. Inactive rows keep
+    ``rows.force``. Differentiable in every argument but ``rows``."""
+    J, act = rows.J, rows.active
+    r = rows.r0 + rows.J_dist @ (qpos - rows.qpos0)
+    imp = impedance(r, rows.solimp)
+    aref = -rows.b * (J @ qvel) - rows.k * imp * r
+    reg = rows.reg0 * _ratio(imp) / rows.ratio0
+    held = jnp.where(act, 0.0, rows.force)
+    sol = cholesky_solve(mass, jnp.concatenate([(qfrc_smooth + J.T @ held)[:, None], J.T], axis=1))
+    qacc_free, minv_jt = sol[:, 0], sol[:, 1:]
+    mask = act[:, None] & act[None, :]
+    G = jnp.where(mask, J @ minv_jt, 0.0) + jnp.diag(jnp.where(act, reg, 1.0))
+    f = jnp.linalg.solve(G, jnp.where(act, aref - J @ qacc_free, 0.0))
+    return jnp.where(act, f, rows.force)
+
+
+def contact_weights(layout, dx) -> jax.Array:
+    """(nefc, A) 0/1: which of one env's rows make up each arm's normal force on the table (a pyramidal
+    contact's normal force is the sum of its edge forces), as :meth:`MJXBackend.contact_force` reads it."""
+    impl = dx._impl
+    nefc, A = impl.efc_J.shape[0], layout.n_arms
+    con = impl.contact
+    if not layout.contacts or layout.table_geoms.size == 0 or np.size(con.dim) == 0:
+        return jnp.zeros((nefc, A), dx.qpos.dtype)
+    dim, addr = jnp.asarray(con.dim), jnp.asarray(con.efc_address)
+    n_rows = jnp.where(dim == 1, 1, 2 * (dim - 1))
+    rows = jnp.arange(nefc)
+    member = (rows[:, None] >= addr[None]) & (rows[:, None] < (addr + n_rows)[None])
+    g = jnp.asarray(con.geom)
+    table = jnp.asarray(layout.table_geoms)
+    g1_table, g2_table = jnp.isin(g[:, 0], table), jnp.isin(g[:, 1], table)
+    other = jnp.where(g1_table, g[:, 1], g[:, 0])
+    arm_of = jnp.asarray(layout.geom_arm)[other]  # (ncon,)
+    onehot = (arm_of[:, None] == jnp.arange(A)[None]) & (g1_table | g2_table)[:, None]  # (ncon, A)
+    return jax.lax.stop_gradient((member.astype(dx.qpos.dtype) @ onehot.astype(dx.qpos.dtype)))
