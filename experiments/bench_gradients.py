@@ -26,7 +26,9 @@ of each gradient with the baseline's; REMAT is ``rollout(checkpoint=...)``: ``of
 (:mod:`impedax.sim.remat`); SOLVER_GRAD is ``MJXBackend.solver_grad``: ``full`` or ``straight_through`` (the
 constraint solver's value, the unconstrained ``qacc_smooth``'s derivative), or ``tree``
 (``MJXBackend.dynamics_grad = "tree"``: MJX's values, the derivatives of :mod:`impedax.tree`'s measurement and
-transition, constraint forces held: :mod:`impedax.sim.tree_grad`; free space only); PHYSICS is ``default``,
+transition, constraint forces held: :mod:`impedax.sim.tree_grad`; free space only) or ``tree_constraints`` (the
+same plus the constraint solve's derivatives on its active set, :mod:`impedax.sim.constraint_grad`: contacts,
+for ``--task wipe``); PHYSICS is ``default``,
 ``no-limits`` (``mjDSBL_LIMIT``: the same physics while no joint limit is reached) or ``no-constraints``
 (``mjDSBL_CONSTRAINT``: no solver at all, but also no joint frictionloss); with ``--task wipe`` (the
 ``panda_wipe`` tuning set-up: the Panda with its pad pressed on the table, 12 gains, the wiping loss) the
@@ -91,8 +93,9 @@ def _variants(a):
                 parts.append("full")
             if len(parts) != 4 or not (parts[3] == "full" or parts[3].split(":")[0] in ("truncate", "windows")):
                 raise SystemExit(f"--variants: {v!r} is not REMAT/SOLVER_GRAD/PHYSICS[/full|truncate:W|windows:W]")
-            if parts[1] not in ("full", "straight_through", "tree"):
-                raise SystemExit(f"--variants: SOLVER_GRAD of {v!r} is not full, straight_through or tree")
+            if parts[1] not in ("full", "straight_through", "tree", "tree_constraints"):
+                raise SystemExit(f"--variants: SOLVER_GRAD of {v!r} is not full, straight_through, tree or "
+                                 "tree_constraints")
             out.append(tuple(parts))
         return out
     cks = {"both": ("off", "step"), "off": ("off",), "on": ("step",)}[a.checkpoint or ("off" if a.quick else "both")]
@@ -142,8 +145,8 @@ def _env(a, solver_grad: str, physics: str):
     else:
         env = sim.Env(robots.load(a.robot), task=sim.Reach(), contacts=False, **kw)
     env.model.opt.disableflags |= int(flags[physics])  # before the MJX model is put (first use)
-    if solver_grad == "tree":
-        env.engine.dynamics_grad = "tree"
+    if solver_grad in ("tree", "tree_constraints"):
+        env.engine.dynamics_grad = solver_grad
     else:
         env.engine.solver_grad = solver_grad
     return env

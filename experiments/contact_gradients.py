@@ -15,7 +15,9 @@ simulation state every W steps):
 
 Variants (``--variants``): ``nominal`` (the model and loss that are scored), ``soft`` (the tool pad's contact
 ``solref`` time constant ``--soft`` [s] in the differentiated model only), ``smooth`` (the force term on a
-20 ms low-passed force, ``force_smooth``), ``soft_smooth`` (both). The smoothed reference is always the
+20 ms low-passed force, ``force_smooth``), ``soft_smooth`` (both), ``tree`` (the nominal model and loss with
+``dynamics_grad="tree_constraints"``: MJX's values, the derivatives of the tree's dynamics and of the
+constraint solve on its active set, :mod:`impedax.sim.constraint_grad`). The smoothed reference is always the
 nominal model with the nominal loss: a variant's gradient is useful when it points where the scored
 objective goes down.
 
@@ -39,7 +41,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _tune_tasks import build_env  # noqa: E402
 
 
-VARIANTS = ("nominal", "soft", "smooth", "soft_smooth")
+VARIANTS = ("nominal", "soft", "smooth", "soft_smooth", "tree")
 
 
 def parse(argv=None):
@@ -157,6 +159,8 @@ def main(argv=None):
     for var in a.variants:
         soft = dict(solref_time=a.soft) if "soft" in var else None
         venv = build_env("panda_wipe", quick, soft=soft)[0] if soft else env
+        if var == "tree":
+            venv = build_env("panda_wipe", quick, dynamics_grad="tree_constraints")[0]
         vloss = tuning.wiping_loss(smooth="smooth" in var)
         res["variants"][var] = {}
         for w in a.variant_windows[var]:

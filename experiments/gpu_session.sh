@@ -84,6 +84,15 @@ want x14_iiwa && part x14_iiwa ${TS:-330} tune_gains.py --tasks iiwa_track --par
 # value_and_grad, same loss and gradient (32 envs x 300 steps, windows of 50: the x14_wipe gradient)
 want grad_wipe && part grad_wipe ${GWI_S:-420} bench_gradients.py --task wipe --horizons 300 --batches 32 --repeat 3 --variants off/full/default/windows:50,off/full/all-contacts/windows:50
 want contact_q && part contact_q ${TS:-420} contact_gradients.py --horizons 50,100,200,300 --variants ${CQ_V:-nominal:0/50,soft_smooth:50} --n-envs 32 --pairs 64
+# session 13: dynamics_grad="tree_constraints" (impedax.sim.constraint_grad): the tree's derivatives plus those of
+# MuJoCo's constraint solve on MJX's active set (contacts, limits, frictionloss), so contact tasks get cheap and
+# exact derivatives. twipe: x14_wipe's comparison with them (projected Adam, 64 fresh envs per step, windows of 50,
+# against CMA-ES / Sep-CMA-ES with 16x the env-steps); tgrad_wipe: one wipe gradient of 64 envs x 300 steps
+# (windows of 50), MJX's derivatives vs these side by side (time, kernels, cosine); tcontact_q: their quality
+# against the smoothed finite-difference estimate, per horizon, full and windowed.
+want twipe && part twipe ${TS:-420} tune_gains.py --tasks panda_wipe --params gains $X14 --grad-envs 64 --grad-iters 45 --dynamics-grad tree_constraints --methods ${XW_M:-default,adam_proj,cmaes,sep_cmaes}
+want tgrad_wipe && part tgrad_wipe ${TGW_S:-300} bench_gradients.py --task wipe --horizons 300 --batches 64 --repeat 3 --variants ${TGW:-off/full/default/windows:50,off/tree_constraints/default/windows:50}
+want tcontact_q && part tcontact_q ${TS:-420} contact_gradients.py --horizons 50,100,200,300 --variants ${CQ_V:-nominal:0/50,tree:0/50} --n-envs 32 --pairs 64
 echo total $SECONDS s
 # session 12: MJX's values with the derivatives of impedax.tree's rigid-body dynamics (MJXBackend.dynamics_grad =
 # "tree", impedax.sim.tree_grad: the reverse pass no longer runs through MJX's smooth dynamics or solver). tgrad: one

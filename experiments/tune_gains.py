@@ -108,9 +108,11 @@ def parse(argv=None):
                    help="checkpoint option of impedax.sim.rollout for the gradient ('step', 'dots', 'solver', 'every:K')")
     p.add_argument("--solver-grad", default="full", choices=("full", "straight_through"),
                    help="MJX constraint solver in reverse mode (MJXBackend.solver_grad)")
-    p.add_argument("--dynamics-grad", default="mjx", choices=("mjx", "tree"),
-                   help="whose derivatives the gradient methods take (MJXBackend.dynamics_grad): MJX's own, or "
-                        "impedax.tree's at MJX's values (impedax.sim.tree_grad; free space only)")
+    p.add_argument("--dynamics-grad", default="mjx", choices=("mjx", "tree", "tree_constraints"),
+                   help="whose derivatives the gradient methods take (MJXBackend.dynamics_grad): MJX's own, "
+                        "impedax.tree's at MJX's values ('tree', impedax.sim.tree_grad; free space only), or those "
+                        "plus the constraint solve's on its active set ('tree_constraints', impedax.sim."
+                        "constraint_grad; contact tasks)")
     p.add_argument("--soft-contact", type=float, default=0.0,
                    help="wipe: solref time constant [s] of the pad in the differentiated model only (0: off)")
     p.add_argument("--smooth-force", action="store_true",
@@ -249,7 +251,10 @@ def run_task(name, a, out: Path):
         for o in {id(obj): obj, id(grad_obj): grad_obj}.values():
             o.env.engine.solver_grad = a.solver_grad
     if a.dynamics_grad != "mjx":  # MJX's values, the tree's derivatives (every program: the values are MJX's)
+        from impedax.sim.tree_grad import check_model
+
         for o in {id(obj): obj, id(grad_obj): grad_obj}.values():
+            check_model(o.env.layout, constraints=a.dynamics_grad == "tree_constraints")
             o.env.engine.dynamics_grad = a.dynamics_grad
     d, P = space.size, a.popsize
     val = env.reset(jax.random.PRNGKey(20_000 + a.seed), a.val_envs)

@@ -31,6 +31,13 @@ def test_version(capsys):
     assert capsys.readouterr().out.startswith("impedax ")
 
 
+def test_dynamics_grad_choices_are_the_backends():
+    from impedax.cli import _args
+    from impedax.sim.mjx_backend import DYNAMICS_GRADS
+
+    assert _args.DYNAMICS_GRADS == DYNAMICS_GRADS
+
+
 @pytest.mark.parametrize("argv, msg", [
     ([], "required: command"),
     (["nosuch"], "invalid choice"),

@@ -9,6 +9,10 @@ import sys
 from pathlib import Path
 from typing import Optional, Sequence
 
+#: ``impedax tune --dynamics-grad`` choices: ``impedax.sim.mjx_backend.DYNAMICS_GRADS`` (repeated here so that
+#: ``impedax --help`` does not import JAX; tests/test_cli.py checks they agree)
+DYNAMICS_GRADS = ("mjx", "tree", "tree_constraints")
+
 ROBOT_CHOICES = ("panda", "iiwa14", "panda_hand")
 TASK_CHOICES = ("reach", "circle", "hold", "teach", "wipe")
 BACKENDS = ("auto", "mujoco", "mjx")
@@ -178,9 +182,11 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--projected", action="store_true",
                    help="gradient methods: projected gradient descent on the gains' bounds (an optimum on a bound, "
                         "e.g. the largest stiffness, is reached in finite steps; tuning.methods.gradient)")
-    t.add_argument("--dynamics-grad", choices=("mjx", "tree"), default="mjx",
-                   help="whose derivatives: MJX's own, or impedax.tree's rigid-body dynamics at MJX's values (a "
-                        "smaller reverse program; joint friction and limit forces held; free-space tasks only)")
+    t.add_argument("--dynamics-grad", choices=DYNAMICS_GRADS, default="mjx",
+                   help="whose derivatives: MJX's own; 'tree': impedax.tree's rigid-body dynamics at MJX's values (a "
+                        "smaller reverse program; joint friction and limit forces held; free-space tasks only); "
+                        "'tree_constraints': the same plus the constraint solve's derivatives on its active set "
+                        "(contacts, limits, friction; for contact tasks such as wipe)")
     t.add_argument("--patience", type=_positive_int, default=None, help="early stop after this many iterations "
                    "without a 0.1%% improvement")
     t.add_argument("--eval-envs", type=int, default=16,
