@@ -101,7 +101,7 @@ echo total $SECONDS s
 # tree's derivatives for the projected Adam (free space: the tree's check refuses contact tasks).
 TG=${TG:-off/full/default/full,off/tree/default/full,off/full/default/windows:50,off/tree/default/windows:50}
 want tgrad && part tgrad ${TG_S:-300} bench_gradients.py --horizons 300 --batches 256 --repeat 3 --variants $TG
-want tproj_track && part tproj_track ${TS:-330} tune_gains.py --tasks panda_track --params gains $X14 --grad-envs 64 --grad-iters 45 --dynamics-grad tree --methods ${XP_M:-default,adam_proj,cmaes,sep_cmaes}
+want tproj_track && part tproj_track ${TS:-330} tune_gains.py --tasks panda_track --params gains $X14 --grad-envs 64 --grad-iters ${XT_IT:-45} --dynamics-grad tree --methods ${XP_M:-default,adam_proj,cmaes,sep_cmaes}
 want tiiwa_track && part tiiwa_track ${TS:-330} tune_gains.py --tasks iiwa_track --params gains $X14 --grad-envs 64 --grad-iters ${XG_IT:-45} --dynamics-grad tree --methods ${XP_M:-default,adam_proj,cmaes,sep_cmaes}
 # session 12: iiwa_track's projected Adam stalled on a plateau (gain_slice.py): K = 4 projected learners from spread starts,
 # 16 envs each (the same env-steps per iteration as one learner of 64), against CMA-ES

@@ -89,6 +89,9 @@ def test_rows_model_and_transition_derivatives_match_mujoco_in_contact():
     # in contact: the pad's four pyramid edges carry the load; frictionloss rows both saturated and not
     assert np.sum(active & (types == int(mujoco.mjtConstraint.mjCNSTR_CONTACT_PYRAMIDAL))) == 4
     assert 9.0 < float(np.sum(np.where(active, force, 0.0))) < 15.0
+    # the contact rows' Jacobians rebuilt from their directions and the bodies' frames are MJX's
+    J0 = constraint_grad.row_jacobian(rows, constraint_grad.Kinematics(m), dx.xpos, dx.xmat, dx.xaxis, dx.xanchor)
+    np.testing.assert_allclose(np.asarray(J0), np.asarray(dx._impl.efc_J), rtol=0, atol=1e-12)
     # the rows' parameters (matched at run time) give MJX's reference accelerations
     imp = constraint_grad.impedance(rows.r0, rows.solimp)
     aref = -rows.b * (rows.J @ dx.qvel) - rows.k * imp * rows.r0
@@ -123,13 +126,10 @@ def test_rows_model_and_transition_derivatives_match_mujoco_in_contact():
         cols.append((a - b) / (2 * eps))
     fd = np.stack(cols, 1)
     vel = slice(nv, 2 * nv)
-    # d qvel' / d (qvel, tau, wrench): exact (the held row Jacobians do not depend on them)
-    for block in (slice(nv, 2 * nv), slice(2 * nv, 2 * nv + nu), slice(2 * nv + nu, None)):
+    # d qvel' / d (qpos, qvel, tau, wrench), each block to its own scale (holding the constraint forces instead:
+    # 75 %, 2 %, 35 %, 31 % off; holding the row Jacobians: 7 % off in d/d qpos)
+    for block in (slice(0, nv), slice(nv, 2 * nv), slice(2 * nv, 2 * nv + nu), slice(2 * nv + nu, None)):
         np.testing.assert_allclose(jac[vel, block], fd[vel, block], rtol=0, atol=1e-6 * np.max(np.abs(fd[vel, block])))
-    # d qvel' / d qpos: the held Jacobians' change with the configuration is left out (about 7 % here; holding the
-    # constraint forces instead is off by 75 %)
-    pos = slice(0, nv)
-    assert np.max(np.abs(jac[vel, pos] - fd[vel, pos])) < 0.15 * np.max(np.abs(fd[vel, pos]))
 
 
 @pytest.mark.parametrize("dynamics_grad", ["tree_constraints"])

@@ -20,9 +20,16 @@ MuJoCo's (from MJX's ``efc_*`` arrays at the period's start, and the model's ``s
 - the distance ``r`` linearised in the joint positions along the row's distance Jacobian (a contact's normal
   row; a limit's own row; none for frictionloss), ``imp`` MuJoCo's impedance curve at ``r``.
 
-Held (no derivative): the Jacobians ``J`` (their change with the configuration is second order in the
-displacement times the force), the contact frames and the active set. Refused (:func:`check_model`):
-elliptic cones, noslip iterations, and joints whose ``qpos`` is not their ``qvel``'s integral (free/ball).
+- a contact row's Jacobian at the current configuration: its direction (the pyramid edge ``n +- mu_k t_k`` in
+  the contact frame) times the difference of the two bodies' Jacobians at the contact point (frictionloss and
+  limit rows: constant unit rows). The contact point moves as MuJoCo's does for a sphere or a vertex on a fixed
+  surface: with the moving geom's anchor (a sphere's centre, translated; otherwise the material point), less
+  half its normal displacement (MuJoCo puts the point midway between the surfaces); between two moving
+  bodies, with the mean of their anchors.
+
+Held (no derivative): the contact frames (a plane's is constant; a curved surface's turns, second order here),
+the distance's Jacobian in the linearised distance (second order) and the active set. Refused (:func:`check_model`): elliptic cones,
+noslip iterations, and joints whose ``qpos`` is not their ``qvel``'s integral (free/ball).
 """
 
 from __future__ import annotations
@@ -63,7 +70,10 @@ class Rows(NamedTuple):
     ``k``, ``b`` (nefc,) ``solref``'s stiffness and damping [1/s^2, 1/s] (``aref = -b J qvel - k imp r``);
     ``solimp`` (nefc, 5); ``reg0`` (nefc,) MJX's regulariser ``R = 1/efc_D`` and ``ratio0`` its
     ``(1 - imp) / imp`` at ``r0``; ``active`` (nefc,) rows in the quadratic zone; ``force`` (nefc,) MJX's
-    solution [N, Nm]; ``qpos0`` (nq,) where ``r0`` was taken."""
+    solution [N, Nm]; ``qpos0`` (nq,) where ``r0`` was taken; ``contact`` (nefc,) contact rows (touching), with
+    ``direction`` (nefc, 6) their world direction (translation, rotation), ``bodies`` (nefc, 2) the contact's
+    two bodies, ``anchor`` (nefc, 2, 3) each side's anchor in its body's frame and ``anchor0`` in the world at
+    ``qpos0``, ``point0`` (nefc, 3) the contact point and ``normal`` (nefc, 3) the contact normal [m]."""
 
     J: jax.Array
     J_dist: jax.Array
@@ -76,6 +86,13 @@ class Rows(NamedTuple):
     active: jax.Array
     force: jax.Array
     qpos0: jax.Array
+    contact: jax.Array
+    direction: jax.Array
+    bodies: jax.Array
+    anchor: jax.Array
+    anchor0: jax.Array
+    point0: jax.Array
+    normal: jax.Array
 
 
 def impedance(r, solimp):
@@ -114,6 +131,10 @@ def rows_of_mjx(m: mujoco.MjModel, dx, efc_force) -> Rows:
     solimp = jnp.where(is_fric[:, None], c(m.dof_solimp)[dof], c(m.jnt_solimp)[jnp.asarray(m.dof_jntid)[dof]])
     J_dist = jnp.where(is_fric[:, None], 0.0, J)
     con = impl.contact
+    direction = jnp.zeros((nefc, 6), dtype)
+    bodies = jnp.zeros((nefc, 2), jnp.int32)
+    anchor = anchor0 = jnp.zeros((nefc, 2, 3), dtype)
+    point0 = normal_dir = jnp.zeros((nefc, 3), dtype)
     if np.size(con.dim):
         dim, addr = jnp.asarray(con.dim), jnp.asarray(con.efc_address)
         n_rows = jnp.where(dim == 1, 1, 2 * (dim - 1))  # pyramidal: two edges per friction direction
@@ -125,6 +146,24 @@ def rows_of_mjx(m: mujoco.MjModel, dx, efc_force) -> Rows:
         second = jnp.clip(first + 1, 0, nefc - 1)
         normal = jnp.where(((typ == _PYRAMIDAL) & (dim[ci] > 1))[:, None], 0.5 * (J[first] + J[second]), J)
         J_dist = jnp.where(is_contact[:, None], normal, J_dist)
+        # the row's direction in the contact's 6-d frame: (n, t1, t2) translations, then rotations about them;
+        # a pyramid's rows come in pairs n + mu_k e_k, n - mu_k e_k for the friction dimensions k = 1 .. dim - 1
+        frame = con.frame[ci].astype(dtype)  # (nefc, 3, 3), rows n, t1, t2
+        zero = jnp.zeros_like(frame)
+        E = jnp.concatenate([jnp.concatenate([frame, zero], -1), jnp.concatenate([zero, frame], -1)], 1)  # (nefc, 6, 6)
+        j = rows - addr[ci]
+        kdim = jnp.clip(j // 2 + 1, 1, 5)
+        sign = jnp.where(j % 2 == 0, 1.0, -1.0).astype(dtype)
+        mu = jnp.take_along_axis(con.friction[ci].astype(dtype), (kdim - 1)[:, None], 1)[:, 0]
+        edge = E[:, 0] + (sign * mu)[:, None] * jnp.take_along_axis(E, kdim[:, None, None], 1)[:, 0]
+        direction = jnp.where((dim[ci] > 1)[:, None], edge, E[:, 0])
+        geoms = jnp.asarray(con.geom)[ci]  # (nefc, 2)
+        bodies = jnp.asarray(m.geom_bodyid)[geoms]
+        point0, normal_dir = con.pos[ci].astype(dtype), frame[:, 0]
+        material = jnp.einsum("rsji,rsj->rsi", dx.xmat[bodies], point0[:, None] - dx.xpos[bodies])
+        sphere = (jnp.asarray(m.geom_type)[geoms] == int(mujoco.mjtGeom.mjGEOM_SPHERE))[..., None]
+        anchor = jnp.where(sphere, c(m.geom_pos)[geoms], material)  # a sphere's centre / the material point
+        anchor0 = dx.xpos[bodies] + jnp.einsum("rsij,rsj->rsi", dx.xmat[bodies], anchor)
     dmax = jnp.clip(solimp[:, 1], _MINIMP, _MAXIMP)
     tc = solref[:, 0]
     if not m.opt.disableflags & int(mujoco.mjtDisableBit.mjDSBL_REFSAFE):
@@ -137,15 +176,62 @@ def rows_of_mjx(m: mujoco.MjModel, dx, efc_force) -> Rows:
     floss = impl.efc_frictionloss
     active = jnp.where(is_fric, (jnp.abs(force) < floss * (1 - 1e-5)) & (floss > 0), force > 0) & (D > 0)
     reg0 = 1.0 / jnp.where(D > 0, D, 1.0)
-    return sg(Rows(J, J_dist, r0, k, b, solimp, reg0, _ratio(impedance(r0, solimp)), active, force, dx.qpos))
+    return sg(Rows(J, J_dist, r0, k, b, solimp, reg0, _ratio(impedance(r0, solimp)), active, force, dx.qpos,
+                   is_contact & jnp.any(J != 0, axis=1), direction, bodies, anchor, anchor0, point0,
+                   normal_dir))  # MJX zeroes the rows of a contact that does not touch
 
 
-def efc_force(rows: Rows, qpos, qvel, mass, qfrc_smooth):
+class Kinematics:
+    """What :func:`row_jacobian` needs of a model (static): every dof's joint, hinge flag, and which dofs move
+    each body."""
+
+    def __init__(self, m: mujoco.MjModel):
+        self.dof_jnt = np.asarray(m.dof_jntid)
+        self.hinge = np.asarray(m.jnt_type)[self.dof_jnt] == int(mujoco.mjtJoint.mjJNT_HINGE)
+        moves = np.zeros((m.nbody, m.nv), bool)
+        for b in range(m.nbody):
+            a = b
+            while a > 0:
+                moves[b] |= np.asarray(m.dof_bodyid) == a
+                a = int(m.body_parentid[a])
+        self.moves = moves
+
+
+def row_jacobian(rows: Rows, kin: Kinematics, xpos, xmat, xaxis, xanchor):
+    """(nefc, nv) row Jacobians of one env at the configuration whose frames are ``xpos`` (nbody, 3), ``xmat``
+    (nbody, 3, 3), ``xaxis``/``xanchor`` (njnt, 3): contact rows recomputed at the moved contact point (module
+    docstring), the others ``rows.J``."""
+    from impedax.measure import jacobian_from_axes
+
+    b1, b2 = rows.bodies[:, 0], rows.bodies[:, 1]
+    moved = xpos[rows.bodies] + jnp.einsum("rsij,rsj->rsi", xmat[rows.bodies], rows.anchor) - rows.anchor0
+    n = rows.normal
+
+    def off_surface(d):  # a displacement less half its normal part
+        return d - 0.5 * n * jnp.sum(n * d, -1, keepdims=True)
+
+    d1, d2 = moved[:, 0], moved[:, 1]
+    shift = jnp.where((b1 == 0)[:, None], off_surface(d2), jnp.where((b2 == 0)[:, None], off_surface(d1),
+                                                                      0.5 * (d1 + d2)))
+    p = rows.point0 + shift  # (nefc, 3)
+    axis, anchor = xaxis[kin.dof_jnt], xanchor[kin.dof_jnt]  # (nv, 3)
+    moves = jnp.asarray(kin.moves)
+    J = 0.0
+    for s, sign in ((1, 1.0), (0, -1.0)):  # body 2 minus body 1, both at the contact point
+        jacp, jacr = jacobian_from_axes(axis, anchor, p, kin.hinge, moves[rows.bodies[:, s]])  # (nefc, nv, 3)
+        J = J + sign * (jnp.einsum("rvi,ri->rv", jacp, rows.direction[:, :3])
+                        + jnp.einsum("rvi,ri->rv", jacr, rows.direction[:, 3:]))
+    return jnp.where(rows.contact[:, None], J, rows.J)
+
+
+def efc_force(rows: Rows, qpos, qvel, mass, qfrc_smooth, J=None):
     """(nefc,) constraint forces of one env [N, Nm] from the linear model of the solve on ``rows.active``:
     ``qpos`` (nq,), ``qvel`` (nv,), ``mass`` (nv, nv) joint-space inertia, ``qfrc_smooth`` (nv,) every
-    unconstrained generalized force (actuators, passive, applied, minus bias) [Nm]. Inactive rows keep
-    ``rows.force``. Differentiable in every argument but ``rows``."""
-    J, act = rows.J, rows.active
+    unconstrained generalized force (actuators, passive, applied, minus bias) [Nm]; ``J`` (nefc, nv) the row
+    Jacobians at ``qpos`` (:func:`row_jacobian`; default ``rows.J``, held). Inactive rows keep ``rows.force``.
+    Differentiable in every argument but ``rows``."""
+    J = rows.J if J is None else J
+    act = rows.active
     r = rows.r0 + rows.J_dist @ (qpos - rows.qpos0)
     imp = impedance(r, rows.solimp)
     aref = -rows.b * (J @ qvel) - rows.k * imp * r

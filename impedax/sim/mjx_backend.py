@@ -44,6 +44,11 @@ def check_dynamics_grad(value: str) -> str:
     return value
 
 
+def _table_force(efc_force, weights):
+    """(B, A) arms' normal forces on the table from the row forces (B, nefc) and weights (B, nefc, A)."""
+    return jnp.einsum("br,bra->ba", efc_force, weights)
+
+
 class MJXBackend:
     """MuJoCo MJX (``impl="jax"`` needed for gradients); see the module docstring."""
 
@@ -202,10 +207,11 @@ class MJXBackend:
         rows = jax.vmap(lambda d, f: constraint_grad.rows_of_mjx(m, d, f))(dx, first_force)
         qpos, qvel, efc = td.advance(raw, q, v, tau, wrench, inertial, model.dof_damping, held, dx.ctrl,
                                      (new.qpos, new.qvel, new._impl.efc_force), rows)
-        if self.layout.contacts:  # the table force: MJX's value, the row forces' derivative (straight through)
+        if self.layout.contacts:  # the table force: MJX's value, the row forces' derivative
+            from impedax.sim.tree_grad import surrogate
+
             w = jax.vmap(lambda d: constraint_grad.contact_weights(self.layout, d))(new)
-            model_cf = jnp.einsum("br,bra->ba", efc, w)
-            cf = cf + (model_cf - sg(model_cf))
+            cf = surrogate(_table_force, cf, (efc, w))
         return new.replace(qpos=qpos, qvel=qvel), cf, inputs, out
 
     def contact_force(self, physics):

@@ -122,6 +122,7 @@ class TreeDynamics:
         self._force_lo = np.where(m.actuator_forcelimited, m.actuator_forcerange[:, 0], -np.inf)
         self._force_hi = np.where(m.actuator_forcelimited, m.actuator_forcerange[:, 1], np.inf)
         self.timestep, self.substeps = float(m.opt.timestep), int(layout.substeps)
+        self._kinematics = constraint_grad.Kinematics(m) if constraints else None
 
     def fields(self, qpos, qvel, inertial=None) -> dict:
         """The tree's :data:`FIELDS` at ``qpos`` (B, nq), ``qvel`` (B, nv) (MuJoCo's names and layouts, B
@@ -202,8 +203,11 @@ class TreeDynamics:
             qfrc_smooth = qfrc_act - damping * qvel + qfrc_xfrc - f["qfrc_bias"]
             qfrc_c = qfrc_constraint[s]
             if rows is not None:  # the held value, the linear model's derivative (straight through)
-                force = jax.vmap(constraint_grad.efc_force)(rows, qpos, qvel, f["mass"], qfrc_smooth)
-                model = small_sum(rows.J * force[:, :, None], 1)
+                J = jax.vmap(functools.partial(constraint_grad.row_jacobian, kin=self._kinematics))(
+                    rows, xpos=f["xpos"], xmat=f["xmat"].reshape(f["xmat"].shape[:-1] + (3, 3)), xaxis=f["xaxis"],
+                    xanchor=f["xanchor"])
+                force = jax.vmap(constraint_grad.efc_force)(rows, qpos, qvel, f["mass"], qfrc_smooth, J)
+                model = small_sum(J * force[:, :, None], 1)
                 qfrc_c = qfrc_c + (model - jax.lax.stop_gradient(model))
             m_hat = f["mass"] + h * jax.vmap(jnp.diag)(damping)  # damping implicit (Euler and implicitfast)
             qacc = jax.vmap(cholesky_solve)(m_hat, qfrc_smooth + qfrc_c)
