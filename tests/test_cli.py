@@ -262,6 +262,7 @@ def test_tune_command_wiring(tmp_path, monkeypatch, capsys):
 
     def fake_tune(objective, states, optimizer, n_iters, patience, progress, out_dir, projected):
         seen.update(projected=projected, n_steps=objective.n_steps, backend=objective.env.backend, iters=objective.env.model.opt.iterations,
+                    dynamics_grad=objective.env.engine.dynamics_grad,
                     truncate=objective.truncate, parallel=objective.parallel,
                     batch=int(states.time.shape[0]), n_iters=n_iters,
                     k0=np.asarray(objective.space.constrain(objective.space.init()).stiffness))
@@ -288,6 +289,10 @@ def test_tune_command_wiring(tmp_path, monkeypatch, capsys):
     assert len(m["held_out"]["tuned"]["per_env"]["rms_position_error"]) == 2
     assert _png(out / "learning_curve.png")
     assert "held-out envs x 100 steps" in capsys.readouterr().out
+    # a contact task with the constraint solve's derivatives (impedax.sim.constraint_grad): accepted and wired
+    assert cli.main(["tune", "--task", "wipe", "--envs", "1", "--steps", "20", "--iterations", "2", "--eval-envs", "1",
+                     "--eval-steps", "50", "--dynamics-grad", "tree_constraints", "--out", str(tmp_path / "w")]) == 0
+    assert seen["dynamics_grad"] == "tree_constraints" and seen["backend"] == "mjx"
 
 
 def test_bench_builtin(tmp_path, capsys):
