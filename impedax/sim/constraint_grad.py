@@ -203,7 +203,8 @@ def row_jacobian(rows: Rows, kin: Kinematics, xpos, xmat, xaxis, xanchor):
     docstring), the others ``rows.J``."""
     from impedax.measure import jacobian_from_axes
 
-    b1, b2 = rows.bodies[:, 0], rows.bodies[:, 1]
+    moves = jnp.asarray(kin.moves)
+    fixed = ~jnp.any(moves[rows.bodies], -1)  # (nefc, 2): a side no dof moves (the world, a static body)
     moved = xpos[rows.bodies] + jnp.einsum("rsij,rsj->rsi", xmat[rows.bodies], rows.anchor) - rows.anchor0
     n = rows.normal
 
@@ -211,11 +212,9 @@ def row_jacobian(rows: Rows, kin: Kinematics, xpos, xmat, xaxis, xanchor):
         return d - 0.5 * n * jnp.sum(n * d, -1, keepdims=True)
 
     d1, d2 = moved[:, 0], moved[:, 1]
-    shift = jnp.where((b1 == 0)[:, None], off_surface(d2), jnp.where((b2 == 0)[:, None], off_surface(d1),
-                                                                      0.5 * (d1 + d2)))
+    shift = jnp.where(fixed[:, :1], off_surface(d2), jnp.where(fixed[:, 1:], off_surface(d1), 0.5 * (d1 + d2)))
     p = rows.point0 + shift  # (nefc, 3)
     axis, anchor = xaxis[kin.dof_jnt], xanchor[kin.dof_jnt]  # (nv, 3)
-    moves = jnp.asarray(kin.moves)
     J = 0.0
     for s, sign in ((1, 1.0), (0, -1.0)):  # body 2 minus body 1, both at the contact point
         jacp, jacr = jacobian_from_axes(axis, anchor, p, kin.hinge, moves[rows.bodies[:, s]])  # (nefc, nv, 3)
