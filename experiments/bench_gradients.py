@@ -146,7 +146,7 @@ def _env(a, solver_grad: str, physics: str):
         env = sim.Env(robots.load(a.robot), task=sim.Reach(), contacts=False, **kw)
     env.model.opt.disableflags |= int(flags[physics])  # before the MJX model is put (first use)
     if solver_grad in ("tree", "tree_constraints"):
-        env.engine.dynamics_grad = solver_grad
+        env.engine.set_dynamics_grad(solver_grad)
     else:
         env.engine.solver_grad = solver_grad
     return env

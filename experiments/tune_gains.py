@@ -251,11 +251,8 @@ def run_task(name, a, out: Path):
         for o in {id(obj): obj, id(grad_obj): grad_obj}.values():
             o.env.engine.solver_grad = a.solver_grad
     if a.dynamics_grad != "mjx":  # MJX's values, the tree's derivatives (every program: the values are MJX's)
-        from impedax.sim.tree_grad import check_model
-
         for o in {id(obj): obj, id(grad_obj): grad_obj}.values():
-            check_model(o.env.layout, constraints=a.dynamics_grad == "tree_constraints")
-            o.env.engine.dynamics_grad = a.dynamics_grad
+            o.env.engine.set_dynamics_grad(a.dynamics_grad)
     d, P = space.size, a.popsize
     val = env.reset(jax.random.PRNGKey(20_000 + a.seed), a.val_envs)
     tests = [env.reset(jax.random.PRNGKey(10_000 + i), a.n_envs) for i in range(a.test_envs // a.n_envs)]

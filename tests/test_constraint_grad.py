@@ -178,6 +178,15 @@ def test_models_the_constraint_model_cannot_differentiate_are_named():
     check_model(Layout.of(m, robot.arms, 1, 0.001, True), constraints=True)  # the wiping robot: accepted
     with pytest.raises(ValueError, match="contacts"):
         check_model(Layout.of(m, robot.arms, 1, 0.001, True))
+    # a converged solver is for the tree's derivatives only: MJX's own need one iteration (no while_loop)
+    from impedax import tuning
+
+    with pytest.raises(ValueError, match="solver_iterations=1"):
+        tuning.make_env(robot, dynamics_grad="mjx", solver_iterations=3, **_wipe()[1])
+    env = tuning.make_env(robot, dynamics_grad="tree_constraints", solver_iterations=3, **_wipe()[1])
+    assert env.model.opt.iterations == 3 and env.engine.dynamics_grad == "tree_constraints"
+    with pytest.raises(ValueError, match="dynamics_grad must be one of"):
+        env.engine.set_dynamics_grad("tree_contacts")
     m.opt.cone = int(mujoco.mjtCone.mjCONE_ELLIPTIC)
     m.opt.noslip_iterations = 2
     with pytest.raises(ValueError, match="tree_constraints.*elliptic.*noslip"):

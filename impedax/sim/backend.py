@@ -116,6 +116,15 @@ def measure_frames(layout: Layout, raw: dict, jacp, jacr):
                        orientation=orientation, jacobian=jac, mass_matrix=mass, bias=raw["qfrc_bias"][:, L.dof_adr])
 
 
+def table_contact_arms(xp, layout: Layout, geom):
+    """(ncon, A) 0/1: contact i (geom pair ``geom[i]``, (ncon, 2)) is between arm a's geoms and the table."""
+    table = xp.asarray(layout.table_geoms)
+    g1_table, g2_table = xp.isin(geom[:, 0], table), xp.isin(geom[:, 1], table)
+    other = xp.where(g1_table, geom[:, 1], geom[:, 0])
+    return (xp.asarray(layout.geom_arm)[other][:, None] == xp.arange(layout.n_arms)[None]) & \
+        (g1_table | g2_table)[:, None]
+
+
 def flange_xfrc(xp, wrench, site_pos, com_pos, base_rot):
     """MuJoCo ``xfrc_applied`` rows (A, 6) of the flange bodies for a wrench (A, 6) acting at the flange
     sites in the arms' root frames: world force ``R_b f`` and moment ``R_b m + (p_site - p_com) x R_b f``

@@ -42,11 +42,11 @@ import mujoco
 import numpy as np
 
 from impedax.linalg import cholesky_solve
+from impedax.sim.backend import table_contact_arms
 
 _FRICTION = (int(mujoco.mjtConstraint.mjCNSTR_FRICTION_DOF), int(mujoco.mjtConstraint.mjCNSTR_FRICTION_TENDON))
 _CONTACT = (int(mujoco.mjtConstraint.mjCNSTR_CONTACT_FRICTIONLESS), int(mujoco.mjtConstraint.mjCNSTR_CONTACT_PYRAMIDAL))
 _PYRAMIDAL = int(mujoco.mjtConstraint.mjCNSTR_CONTACT_PYRAMIDAL)
-_LIMIT = (int(mujoco.mjtConstraint.mjCNSTR_LIMIT_JOINT),)
 _MINIMP, _MAXIMP = 1e-4, 0.9999  # MuJoCo's mjMINIMP, mjMAXIMP
 
 
@@ -112,6 +112,14 @@ def _ratio(imp):
     return (1.0 - imp) / imp
 
 
+def _contact_members(con, nefc):
+    """(nefc, ncon) bool: row r is one of contact c's rows (a pyramid's 2 (dim - 1) edges, or its one row)."""
+    dim, addr = jnp.asarray(con.dim), jnp.asarray(con.efc_address)
+    n_rows = jnp.where(dim == 1, 1, 2 * (dim - 1))
+    rows = jnp.arange(nefc)[:, None]
+    return (rows >= addr[None]) & (rows < (addr + n_rows)[None])
+
+
 def rows_of_mjx(m: mujoco.MjModel, dx, efc_force) -> Rows:
     """:class:`Rows` of one env from its ``mjx.Data`` ``dx`` after ``fwd_position``/``fwd_velocity`` (the rows
     at the period's start) and the solver's ``efc_force`` of that period (nefc,). Rows are matched to their
@@ -137,9 +145,7 @@ def rows_of_mjx(m: mujoco.MjModel, dx, efc_force) -> Rows:
     point0 = normal_dir = jnp.zeros((nefc, 3), dtype)
     if np.size(con.dim):
         dim, addr = jnp.asarray(con.dim), jnp.asarray(con.efc_address)
-        n_rows = jnp.where(dim == 1, 1, 2 * (dim - 1))  # pyramidal: two edges per friction direction
-        member = (rows[:, None] >= addr[None]) & (rows[:, None] < (addr + n_rows)[None])
-        ci = jnp.argmax(member, axis=1)
+        ci = jnp.argmax(_contact_members(con, nefc), axis=1)
         solref = jnp.where(is_contact[:, None], con.solref[ci].astype(dtype), solref)
         solimp = jnp.where(is_contact[:, None], con.solimp[ci].astype(dtype), solimp)
         first = jnp.clip(addr[ci], 0, nefc - 1)
@@ -252,14 +258,6 @@ def contact_weights(layout, dx) -> jax.Array:
     con = impl.contact
     if not layout.contacts or layout.table_geoms.size == 0 or np.size(con.dim) == 0:
         return jnp.zeros((nefc, A), dx.qpos.dtype)
-    dim, addr = jnp.asarray(con.dim), jnp.asarray(con.efc_address)
-    n_rows = jnp.where(dim == 1, 1, 2 * (dim - 1))
-    rows = jnp.arange(nefc)
-    member = (rows[:, None] >= addr[None]) & (rows[:, None] < (addr + n_rows)[None])
-    g = jnp.asarray(con.geom)
-    table = jnp.asarray(layout.table_geoms)
-    g1_table, g2_table = jnp.isin(g[:, 0], table), jnp.isin(g[:, 1], table)
-    other = jnp.where(g1_table, g[:, 1], g[:, 0])
-    arm_of = jnp.asarray(layout.geom_arm)[other]  # (ncon,)
-    onehot = (arm_of[:, None] == jnp.arange(A)[None]) & (g1_table | g2_table)[:, None]  # (ncon, A)
-    return jax.lax.stop_gradient((member.astype(dx.qpos.dtype) @ onehot.astype(dx.qpos.dtype)))
+    dtype = dx.qpos.dtype
+    arms = table_contact_arms(jnp, layout, jnp.asarray(con.geom))  # (ncon, A)
+    return jax.lax.stop_gradient(_contact_members(con, nefc).astype(dtype) @ arms.astype(dtype))

@@ -24,7 +24,7 @@ import mujoco
 import numpy as np
 
 from impedax.measure import measure_mjx
-from impedax.sim.backend import Layout, flange_xfrc
+from impedax.sim.backend import Layout, flange_xfrc, table_contact_arms
 
 
 def mjx_module():
@@ -71,6 +71,15 @@ class MJXBackend:
     def __init__(self, layout: Layout, impl: str = "jax"):
         self.layout, self.impl = layout, impl
         self._mx = None
+
+    def set_dynamics_grad(self, value: str) -> None:
+        """Set :attr:`dynamics_grad` (before the first compile), refusing a value or a model it cannot serve with
+        a ``ValueError`` that says why (:func:`impedax.sim.tree_grad.check_model`)."""
+        if check_dynamics_grad(value) != "mjx":
+            from impedax.sim.tree_grad import check_model
+
+            check_model(self.layout, constraints=value == "tree_constraints")
+        self.dynamics_grad = value
 
     @property
     def mjx_model(self):
@@ -226,15 +235,10 @@ class MJXBackend:
             return jnp.zeros(A, dx.qpos.dtype)
         with contextlib.redirect_stdout(io.StringIO()):
             from mujoco.mjx._src import support  # no public per-contact force in MJX
-        geom_arm, table = jnp.asarray(L.geom_arm), jnp.asarray(L.table_geoms)
         total = jnp.zeros(A, dx.qpos.dtype)
         for dim in np.unique(c.dim):
             f, idx = support.contact_force_dim(self.mjx_model, dx, int(dim))
-            g = c.geom[idx]
-            g1_table, g2_table = jnp.isin(g[:, 0], table), jnp.isin(g[:, 1], table)
-            other = jnp.where(g1_table, g[:, 1], g[:, 0])
-            onehot = (geom_arm[other][:, None] == jnp.arange(A)[None]) & (g1_table | g2_table)[:, None]
-            total = total + jnp.sum(onehot * f[:, :1], axis=0)
+            total = total + jnp.sum(table_contact_arms(jnp, L, jnp.asarray(c.geom)[idx]) * f[:, :1], axis=0)
         return total
 
     # ------------------------------------------------------------------------------------ drivers

@@ -85,11 +85,7 @@ def make_env(robot, task=None, controller: Optional[ix.ControllerConfig] = None,
     cls = FilterEnv if tune_filters else Env
     env = cls(robot, controller=controller, task=task, backend="mjx", impl="jax", solver_iterations=iterations,
               ls_iterations=ls_iterations, **kwargs)
-    if dynamics_grad != "mjx":
-        from impedax.sim.tree_grad import check_model
-
-        check_model(env.layout, constraints=dynamics_grad == "tree_constraints")  # refused now, not when traced
-        env.engine.dynamics_grad = dynamics_grad
+    env.engine.set_dynamics_grad(dynamics_grad)  # refused now, not when traced
     return env
 
 
