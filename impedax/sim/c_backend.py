@@ -34,6 +34,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
+from impedax import codegen
 from impedax import tree as tree_mod
 from impedax.measure import _static_joint_info, jacobian_from_axes
 from impedax.sim.backend import Layout, flange_xfrc, measure_frames
@@ -317,7 +318,7 @@ class CBackend:
         """``(jitted (state, mass, inputs) -> control's outputs, whether it reads the mass matrix)``."""
         got = self._jitted.get(control)
         if got is None:
-            fn = jax.jit(lambda state, mass, inputs: control(self.measure(dict(state, mass=mass)), inputs))
+            fn = codegen.jit(lambda state, mass, inputs: control(self.measure(dict(state, mass=mass)), inputs))
             got = self._jitted[control] = (fn, _reads_mass(fn, batch.state, batch.mass, inputs))
         return got
 
@@ -346,8 +347,8 @@ class CBackend:
 
             state, mass = jax.eval_shape(_tree_fields(self.tree, randomized, True), qpos, qvel, inertial)
             fields = _tree_fields(self.tree, randomized, _reads_mass(jax.jit(act), state, mass, inputs))
-            fn = self._jitted[key] = jax.jit(lambda qpos, qvel, inertial, inputs: act(*fields(qpos, qvel, inertial),
-                                                                                      inputs))
+            fn = self._jitted[key] = codegen.jit(lambda qpos, qvel, inertial, inputs: act(*fields(qpos, qvel, inertial),
+                                                                                          inputs))
         return fn
 
     def _resume(self, physics, B: int, model):

@@ -23,6 +23,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
+from impedax import codegen
 from impedax.measure import measure_mjx
 from impedax.sim.backend import Layout, flange_xfrc, table_contact_arms
 
@@ -104,7 +105,7 @@ class MJXBackend:
         if hit is not None and hit[0] is mx:
             return hit[1]
         dx0 = mjx_module().make_data(mx)
-        fn = jax.jit(lambda q: jax.vmap(lambda qq: dx0.replace(qpos=qq))(q))
+        fn = codegen.jit(lambda q: jax.vmap(lambda qq: dx0.replace(qpos=qq))(q))
         cache[np.dtype(dtype).name] = (mx, fn)
         return fn
 
@@ -247,11 +248,11 @@ class MJXBackend:
         return jax.lax.scan(body, carry, jnp.arange(n_steps))
 
     def jit(self, fn):
-        return jax.jit(fn)
+        return codegen.jit(fn)
 
     def compile(self, fn, *args):
         t0 = time.perf_counter()
-        compiled = jax.jit(fn).lower(*args).compile()
+        compiled = codegen.jit(fn).lower(*args).compile()
         return compiled, time.perf_counter() - t0
 
     def checkpoint(self, fn, policy=None):

@@ -32,6 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import impedax as ix
+from impedax import codegen
 from impedax._struct import pytree_dataclass
 from impedax.filters import FilterParams
 from impedax.sim import Env, impedance_policy, rollout, windows
@@ -193,7 +194,7 @@ class Objective:
         key = (name, _signature(args))
         if key not in self._compiled:
             t0 = time.perf_counter()
-            self._compiled[key] = jax.jit(fn).lower(*args).compile()
+            self._compiled[key] = codegen.jit(fn).lower(*args).compile()
             self.compile_s[name] = self.compile_s.get(name, 0.0) + time.perf_counter() - t0
         return self._compiled[key]
 
