@@ -19,13 +19,15 @@ if os.environ.get("IMPEDAX_TEST_XLA_DEFAULT") != "1":
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # tests/reference_impl.py and helpers
 
-# The test files, longest first (file totals of `--durations=0` of the whole suite with the options above, idle 2-core
-# CPU, 2026-12-17: sim 354 s, notebooks 208, tuning 184, controller 97, cli 84, distributed 53, kinematics 48,
-# measure 37; tree_grad ~80, session 12; the rest < 20 each): with `-n 2 --dist loadfile` the workers take whole files from this queue, long
-# ones first, short ones filling the gaps at the end (xdist's default queues by number of tests: the few-test, long
-# notebooks and distributed files came late). Files not listed keep their order.
-LONGEST_FIRST = ["test_sim.py", "test_notebooks.py", "test_tuning.py", "test_controller.py", "test_cli.py",
-                 "test_tree_grad.py", "test_distributed.py", "test_kinematics.py", "test_measure.py"]
+# The test files, longest first (file totals of `--durations=0` of the whole suite with the options above, 2-core
+# AMD EPYC development CPU, 2026-12-17 (session 14; 403 s wall): sim 153 s, tuning 105, notebooks 85, controller 65,
+# constraint_grad 63, tree_grad 54, cli 47, kernels 37, distributed 36, kinematics 24, measure 22; the rest < 13
+# each): with `-n 2 --dist loadfile` the workers take whole files from this queue, long ones first, short ones
+# filling the gaps at the end (xdist's default queues by number of tests: the few-test, long notebooks and
+# distributed files came late). Files not listed keep their order.
+LONGEST_FIRST = ["test_sim.py", "test_tuning.py", "test_notebooks.py", "test_controller.py", "test_constraint_grad.py",
+                 "test_tree_grad.py", "test_cli.py", "test_kernels.py", "test_distributed.py", "test_kinematics.py",
+                 "test_measure.py"]
 
 
 def pytest_configure(config):

@@ -37,10 +37,13 @@ def test_options_compile_and_give_the_same_values(monkeypatch):
     monkeypatch.setenv("XLA_FLAGS", "")
     assert codegen._supported()
 
-    def f(x):
-        return jax.lax.scan(lambda c, _: (jnp.tanh(c @ c.T) @ c + 0.1, c.sum()), x, None, length=20)
+    rng = np.random.default_rng(0)
+    w = jnp.asarray(rng.normal(size=(7, 7)) / 7.0, jnp.float32)
+    x = jnp.asarray(rng.normal(size=(6, 7)), jnp.float32)
 
-    x = jnp.asarray(np.random.default_rng(0).normal(size=(6, 7)), jnp.float32)
+    def f(x):  # a contraction: roundoff does not grow along the loop
+        return jax.lax.scan(lambda c, _: (0.5 * jnp.tanh(c @ w) + 0.1 * x, jnp.sum(c * c)), x, None, length=20)
+
     a = jax.jit(f, compiler_options={"xla_cpu_use_fusion_emitters": True})(x)
     b = codegen.jit(f)(x)
     for u, v in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
