@@ -79,7 +79,7 @@ def _max_diff(a, b) -> float:
 
 
 def _realtime(options):
-    """(controller, measurement, compile + first call [s], first torque): a RealtimeController built with ``options``."""
+    """(controller, measurement, compile + first call [s], first torque) of a RealtimeController with ``options``."""
     import numpy as np
 
     import impedax as ix
