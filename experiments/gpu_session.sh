@@ -93,6 +93,10 @@ want contact_q && part contact_q ${TS:-420} contact_gradients.py --horizons 50,1
 want twipe && part twipe ${TS:-420} tune_gains.py --tasks panda_wipe --params gains $X14 --grad-envs 64 --grad-iters 45 --dynamics-grad tree_constraints --methods ${XW_M:-default,adam_proj,cmaes,sep_cmaes}
 want tgrad_wipe && part tgrad_wipe ${TGW_S:-300} bench_gradients.py --task wipe --horizons 300 --batches 64 --repeat 3 --variants ${TGW:-off/full/default/windows:50,off/tree_constraints/default/windows:50}
 want tcontact_q && part tcontact_q ${TS:-420} contact_gradients.py --horizons 50,100,200,300 --variants ${CQ_V:-nominal:0/50,tree:0/50} --n-envs 32 --pairs 64
+# session 14 (CPU, results/cpu/twipe_cpu*): with exact contact derivatives projected Adam still stops at 0.656 on the
+# wipe (30 or 120 iterations alike) in a basin of high x stiffness, where CMA-ES finds low x stiffness and damping
+# (0.564): tmany_wipe gives the gradient K = 4 learners from spread starts (16 envs each) against CMA-ES
+want tmany_wipe && part tmany_wipe ${TS:-420} tune_gains.py --tasks panda_wipe --params gains $X14 --grad-envs 16 --grad-iters 45 --learners 4 --init-spread 1.0 --dynamics-grad tree_constraints --methods ${XW_M:-default,adam_proj,many_proj,cmaes}
 echo total $SECONDS s
 # session 12: MJX's values with the derivatives of impedax.tree's rigid-body dynamics (MJXBackend.dynamics_grad =
 # "tree", impedax.sim.tree_grad: the reverse pass no longer runs through MJX's smooth dynamics or solver). tgrad: one
