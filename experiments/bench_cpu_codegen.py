@@ -26,11 +26,14 @@ import time
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import _bench_common as bc  # noqa: E402
 
-GENERATORS = {"fusion-emitters": {"xla_cpu_use_fusion_emitters": True},
-              "no-fusion-emitters": {"xla_cpu_use_fusion_emitters": False}}
+from impedax import codegen  # noqa: E402
+
+#: XLA's default generator, and the options impedax compiles its CPU programs with
+GENERATORS = {"fusion-emitters": {"xla_cpu_use_fusion_emitters": True}, "no-fusion-emitters": codegen.CPU_OPTIONS}
 
 
-def _controller_cases(steps: int):
+def _small_cases(steps: int):
+    """The controller step scans and the tree's reverse period (``bench_kernels``' cases): {name: (fn, args, work)}."""
     import bench_kernels as bk
 
     out = {}
@@ -51,18 +54,13 @@ def _mjx_cases(envs: int, steps: int):
         task, robot, iterations, ls_iterations = "reach", "panda", 1, 4
 
     out = {}
-    for name, grad in (("mjx", "full"), ("mjx-tree", "tree")):
+    for name, grad in (("mjx-grad", "full"), ("mjx-grad-tree", "tree")):
         env = bg._env(A, grad, "default")
-        state = env.reset(jax.random.PRNGKey(0), envs)
         obj = bg._objective(env, steps, False, "full")
-        theta = obj.space.init()
-        if name == "mjx":
-            out["mjx-forward"] = (lambda th, st, o=obj: o.rollout_loss(th, st)[0], (theta, state), envs * steps)
-            out["mjx-grad"] = (jax.value_and_grad(lambda th, st, o=obj: o.gradient_loss(th, st)[0]),
-                               (theta, state), envs * steps)
-        else:
-            out["mjx-grad-tree"] = (jax.value_and_grad(lambda th, st, o=obj: o.gradient_loss(th, st)[0]),
-                                    (theta, state), envs * steps)
+        args = (obj.space.init(), env.reset(jax.random.PRNGKey(0), envs))
+        if grad == "full":  # the forward rollout does not depend on the derivatives: once
+            out["mjx-forward"] = (lambda th, st, o=obj: o.rollout_loss(th, st)[0], args, envs * steps)
+        out[name] = (jax.value_and_grad(lambda th, st, o=obj: o.gradient_loss(th, st)[0]), args, envs * steps)
     return out
 
 
@@ -113,7 +111,7 @@ def main():
     if a.quick:
         a.steps, a.calls, a.rounds, a.mjx_envs, a.mjx_steps = 20, 200, 2, 2, 3
     info = bc.machine_info()
-    cases = _controller_cases(a.steps)
+    cases = _small_cases(a.steps)
     if a.mjx:
         cases.update(_mjx_cases(a.mjx_envs, a.mjx_steps))
     rows, compiled = [], {}
@@ -160,7 +158,6 @@ def main():
                           "speedup_vs_fusion_emitters", "out_rel_diff"], "XLA CPU code generators"))
     bc.write_json(a.out, "cpu_codegen", dict(machine=info, steps=a.steps, calls=a.calls, rounds=a.rounds,
                                              mjx_envs=a.mjx_envs, mjx_steps=a.mjx_steps, rows=rows))
-
 
 
 if __name__ == "__main__":

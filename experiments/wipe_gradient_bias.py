@@ -62,7 +62,7 @@ def main(argv=None):
               flush=True)
         out[f"loss_{name}"] = float(v)
 
-    def f(x):
+    def f(x):  # the loss through the compiled value_and_grad program (a forward-only one would compile again)
         return float(full.value_and_grad(space.unravel(jnp.asarray(x, jnp.float32)), states)[0][0])
 
     hs = [float(h) for h in a.h.split(",")]

@@ -2,7 +2,7 @@
 
 XLA's CPU backend emits its fusions with MLIR "fusion emitters" by default. For impedax's programs, which are
 loops (``lax.scan``/``while``) over many small fusions, that code generator is slow to compile and, for MJX,
-very slow to run: measured side by side in one process (``experiments/bench_cpu_codegen.py``, 2-core
+very slow to run: measured side by side in one process (``experiments/bench_cpu_codegen.py``, 2-core AMD EPYC
 development CPU, jax 0.10.2), an MJX closed-loop rollout (Panda Reach, 4 envs x 20 steps) runs in 4.5 ms
 instead of 1.05 s (212x) and its ``value_and_grad`` in 22 ms instead of 0.73 s (36x), with compile times
 25 -> 13 s and 92 -> 72 s; the controller step and the tree's reverse pass 1.1-1.4x; the outputs agree to
