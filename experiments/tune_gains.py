@@ -62,10 +62,11 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _tune_tasks import PARAMS, TASKS, build_env, parameterise  # noqa: E402
 
-METHODS = ("default", "adam", "adam_proj", "adam_soft", "adam_proj_soft", "many", "many_proj", "cmaes", "sep_cmaes",
-           "random", "bo")
-BLACKBOX = ("cmaes", "sep_cmaes", "random", "bo")
-GRADIENT = ("adam", "adam_proj", "adam_soft", "adam_proj_soft", "many", "many_proj")
+METHODS = ("default", "adam", "adam_proj", "adam_soft", "adam_proj_soft", "many", "many_proj", "smooth_proj",
+           "smooth_fo_proj", "cmaes", "sep_cmaes", "es_proj", "random", "bo")
+BLACKBOX = ("cmaes", "sep_cmaes", "es_proj", "random", "bo")
+GRADIENT = ("adam", "adam_proj", "adam_soft", "adam_proj_soft", "many", "many_proj", "smooth_proj", "smooth_fo_proj")
+SMOOTHED = ("smooth_proj", "smooth_fo_proj", "es_proj")  # tuning.smoothing.smoothed: 2K perturbed rollouts
 MANY = ("many", "many_proj")  # K learners: K x the gradient budget
 SOFT = ("adam_soft", "adam_proj_soft")  # differentiate the softened model / loss
 
@@ -76,7 +77,7 @@ def parse(argv=None):
     p.add_argument("--tasks", default="panda_track,iiwa_track,panda_wipe")
     p.add_argument("--params", default="gains", choices=PARAMS, help="parameterisation")
     p.add_argument("--knots", type=int, default=16, help="knots of the schedule parameterisation")
-    p.add_argument("--methods", default=",".join(m for m in METHODS if m not in SOFT + ("adam_proj", "many_proj")),
+    p.add_argument("--methods", default=",".join(m for m in METHODS if m not in SOFT + SMOOTHED + ("adam_proj", "many_proj", "smooth_fo_proj")),
                    help="comma-separated; a gradient method may name its own learning rate: adam:0.5")
     p.add_argument("--n-envs", type=int, default=256, help="envs per black-box evaluation (and per validation)")
     p.add_argument("--grad-envs", type=int, default=32, help="fresh envs per gradient step")
@@ -95,6 +96,15 @@ def parse(argv=None):
     p.add_argument("--init-spread", type=float, default=0.0,
                    help="'many' / 'many_proj': learners 1..K-1 start at the start + this x N(0, 1) (unconstrained units)")
     p.add_argument("--sigma", type=float, default=1.0, help="initial ES step [unconstrained units]")
+    p.add_argument("--smooth-pairs", type=int, default=2, help="smoothed methods: K antithetic pairs per iteration")
+    p.add_argument("--smooth-envs", type=int, default=None,
+                   help="smoothed methods: envs per perturbed rollout (default --grad-envs / 2K: the same env-steps "
+                        "per iteration as one gradient of --grad-envs)")
+    p.add_argument("--smooth-sigma", type=float, default=0.3,
+                   help="smoothed methods: smoothing scale [y units: box units of [-2, 2] for bounded gains], "
+                        "annealed linearly to a tenth over the schedule")
+    p.add_argument("--smooth-alpha", type=float, default=0.5,
+                   help="smooth_proj: weight of the first-order estimate (smooth_fo_proj: 1, es_proj: 0)")
     p.add_argument("--box", type=float, default=6.0, help="random search / BO box [-box, box] per coordinate")
     p.add_argument("--bo-max-evals", type=int, default=64, help="cap on BO evaluations (GP cost grows)")
     p.add_argument("--method-time-s", type=float, default=45.0, help="wall-clock cap per method (0: none)")
@@ -152,6 +162,10 @@ def parse(argv=None):
         p.error("adam_soft / adam_proj_soft need --soft-contact and/or --smooth-force")
     if a.grad_iters is not None and a.grad_iters < 1:
         p.error("--grad-iters must be >= 1")
+    if a.smooth_pairs < 1 or not a.smooth_sigma > 0 or not 0.0 <= a.smooth_alpha <= 1.0:
+        p.error("--smooth-pairs >= 1, --smooth-sigma > 0, --smooth-alpha in [0, 1]")
+    if a.smooth_envs is None:
+        a.smooth_envs = max(1, a.grad_envs // (2 * a.smooth_pairs))
     return a
 
 
@@ -179,6 +193,11 @@ def make_method(label, a, n_iters, d):
     sched = optax.cosine_decay_schedule(float(lr) if lr else a.lr, max(1, n_iters), alpha=0.1)
     if name in ("adam", "adam_proj", "adam_soft", "adam_proj_soft"):
         return tuning.methods.gradient(optax.adam(sched), name=label, projected=name in ("adam_proj", "adam_proj_soft"))
+    if name in SMOOTHED:
+        alpha = dict(smooth_fo_proj=1.0, es_proj=0.0).get(name, a.smooth_alpha)
+        sig = optax.linear_schedule(a.smooth_sigma, a.smooth_sigma / 10, max(1, n_iters))
+        return tuning.smoothing.smoothed(optax.adam(sched), pairs=a.smooth_pairs, sigma=sig, alpha=alpha,
+                                         batch_size=a.smooth_envs, name=label, projected=True)
     if name in MANY:
         k = a.learners
         scales = np.geomspace(0.25, 4.0, k) if k > 1 else np.ones(1)
@@ -193,6 +212,13 @@ def make_method(label, a, n_iters, d):
     if name == "bo":
         return None if d > 50 else tuning.blackbox.bo(box=a.box, pad_to=a.popsize, seed=a.seed)
     raise ValueError(name)
+
+
+def smoothed_cost(label, a, obj):
+    """Env-steps of one iteration of a smoothed method: 2K rollouts of --smooth-envs (gradients but for es_proj)."""
+    n = a.smooth_envs
+    per = n * a.horizon if method_of(label) == "es_proj" else obj.gradient_env_steps(n)
+    return 2 * a.smooth_pairs * per
 
 
 def first_reach(res, target):
@@ -276,16 +302,19 @@ def run_task(name, a, out: Path):
     for m in a.methods:
         if m == "default":
             continue
-        meth = make_method(m, a, n_iters, d)
+        grad = method_of(m) in GRADIENT
+        budget = G * (a.learners if method_of(m) in MANY else 1) if grad else BB
+        its = n_iters
+        if method_of(m) in SMOOTHED:  # its own iteration cost: the schedules run over the iterations its budget allows
+            its = max(1, budget // smoothed_cost(m, a, grad_obj if grad else obj))
+        meth = make_method(m, a, its, d)
         if meth is None:
             print(f"  {m}: skipped ({d} parameters)", flush=True)
             continue
-        grad = method_of(m) in GRADIENT
-        bs = a.grad_envs if grad else a.n_envs
+        bs = a.smooth_envs if method_of(m) in SMOOTHED else a.grad_envs if grad else a.n_envs
         nominal = method_of(m) not in SOFT and any(method_of(x) in SOFT for x in a.methods)
         gobj = obj if nominal else grad_obj
         prob = tuning.Problem(gobj if grad else obj, batch_size=bs, key=jax.random.PRNGKey(a.seed + 1))
-        budget = G * (a.learners if method_of(m) in MANY else 1) if grad else BB
         t0 = time.perf_counter()
         r = tuning.run(meth, prob, x0, budget_env_steps=budget, time_limit_s=a.method_time_s or None,
                        max_iters=a.bo_max_evals if m == "bo" else None, validation=val, val_pad=P,

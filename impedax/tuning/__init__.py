@@ -22,11 +22,12 @@ stopping on a validation batch, per-iteration env-steps and wall-clock)::
 Modules: :mod:`~impedax.tuning.params` (parameter spaces and transforms), :mod:`~impedax.tuning.losses`
 (loss terms), :mod:`~impedax.tuning.objective` (differentiable rollouts), :mod:`~impedax.tuning.loop`
 (:func:`tune`, plain gradient descent on the driver), :mod:`~impedax.tuning.problem`, :mod:`~impedax.tuning.methods`
-(gradient methods), :mod:`~impedax.tuning.blackbox` (CMA-ES, Sep-CMA-ES, SNES, random search, BO),
+(gradient methods), :mod:`~impedax.tuning.smoothing` (descent on a randomized-smoothing objective),
+:mod:`~impedax.tuning.blackbox` (CMA-ES, Sep-CMA-ES, SNES, random search, BO),
 :mod:`~impedax.tuning.driver` (:func:`run`), :mod:`~impedax.tuning.io` (JSON in/out, back into ``Command``/``ControllerConfig``).
 """
 
-from impedax.tuning import blackbox, methods
+from impedax.tuning import blackbox, methods, smoothing
 from impedax.tuning.driver import RunResult, run
 from impedax.tuning.io import POLICIES, apply_to_command, apply_to_config, load_gains, load_policy, save_gains
 from impedax.tuning.losses import RECORDS, TERMS, Loss, LossContext, tracking_loss, wiping_loss
@@ -37,11 +38,11 @@ from impedax.tuning.problem import Problem
 
 #: Method constructors by name (``impedax tune --method``).
 METHODS = dict(adam=methods.gradient, many=methods.many, cmaes=blackbox.cmaes, sep_cmaes=blackbox.sep_cmaes,
-               snes=blackbox.snes, random=blackbox.random_search, bo=blackbox.bo)
+               snes=blackbox.snes, smoothed=smoothing.smoothed, random=blackbox.random_search, bo=blackbox.bo)
 
 __all__ = [
     "Space", "Transform", "LogScale", "Softplus", "Bounded", "Free", "Fixed", "per_element", "gains_space", "schedule_space",
     "Loss", "LossContext", "TERMS", "RECORDS", "tracking_loss", "wiping_loss",
     "Objective", "FilterEnv", "WithFilters", "make_env", "check_differentiable",
-    "tune", "TuneResult", "Problem", "run", "RunResult", "methods", "blackbox", "METHODS", "save_gains", "load_gains", "load_policy", "POLICIES", "apply_to_command", "apply_to_config",
+    "tune", "TuneResult", "Problem", "run", "RunResult", "methods", "blackbox", "smoothing", "METHODS", "save_gains", "load_gains", "load_policy", "POLICIES", "apply_to_command", "apply_to_config",
 ]

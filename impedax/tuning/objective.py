@@ -12,6 +12,7 @@ the mean loss over a batch of envs (a :class:`impedax.sim.SimState` from ``env.r
 - :meth:`Objective.value`: the forward rollout only (for black-box methods).
 - :meth:`Objective.population`: the forward rollout of P candidate parameter vectors at once, every
   candidate on the same env batch (``vmap`` over candidates: one program of P x B envs).
+- :meth:`Objective.population_value_and_grad`: value and gradient of P parameter vectors on one env batch.
 - :meth:`Objective.many_value_and_grad`: K independent gradients (K learners, each on its own env batch)
   in one program (``vmap`` over learners).
 
@@ -182,6 +183,11 @@ class Objective:
         thetas = jax.vmap(self.space.unravel)(vecs)
         return jax.vmap(self.rollout_loss, in_axes=(0, None))(thetas, state)
 
+    def _population_value_and_grad(self, vecs, state):
+        def one(vec):
+            return jax.value_and_grad(lambda v: self.gradient_loss(self.space.unravel(v), state), has_aux=True)(vec)
+        return jax.vmap(one)(vecs)
+
     def _many_value_and_grad(self, vecs, states):
         def one(vec, st):
             return jax.value_and_grad(lambda v: self.gradient_loss(self.space.unravel(v), st), has_aux=True)(vec)
@@ -214,6 +220,13 @@ class Objective:
         """Forward rollouts of P flat parameter vectors ``vecs`` (P, space.size) on the same env batch:
         ``(losses (P,), terms {name: (P,)})``."""
         return self._call("population", self._population_loss, jnp.asarray(vecs), state)
+
+    def population_value_and_grad(self, vecs, state):
+        """Value and gradient of P flat parameter vectors ``vecs`` (P, space.size) on the same env batch, in
+        one program: ``((losses (P,), terms {name: (P,)}), grads (P, space.size))`` (for perturbation
+        estimates, :func:`impedax.tuning.smoothing.smoothed`)."""
+        check_differentiable(self.env)
+        return self._call("population_value_and_grad", self._population_value_and_grad, jnp.asarray(vecs), state)
 
     def many_value_and_grad(self, vecs, states):
         """K independent gradients in one program: ``vecs`` (K, space.size) flat parameters, ``states`` K env

@@ -1,0 +1,163 @@
+"""Descent on a randomized-smoothing objective (impedax.tuning.smoothing) against closed forms.
+
+No simulation: duck-typed objectives through the real Problem / driver / compiled-population plumbing. The
+smoothed gradient of a step and of a quadratic have closed forms; a staircase loss (zero derivative almost
+everywhere) is where the simulation's derivatives cannot move and the smoothed estimate must.
+"""
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+from scipy import stats
+
+from impedax import tuning
+from impedax.tuning import smoothing
+
+jax.config.update("jax_enable_x64", True)
+
+
+class _Batch(NamedTuple):
+    time: jnp.ndarray  # (B,)
+
+
+class _Env:
+    randomization, backend, impl = None, "mjx", "jax"
+    engine = type("E", (), {"traceable": True})()
+    model = type("M", (), {"opt": type("O", (), {"iterations": 1})()})()
+
+    def reset(self, key, n, randomization=None):
+        return _Batch(jnp.zeros(n))
+
+
+class _Fn(tuning.Objective):
+    """An Objective whose rollout loss is ``fn(x)`` of the flat parameters (Free transforms: y = theta)."""
+
+    def __init__(self, fn, d, space=None):
+        self.env, self.n_steps, self.fn = _Env(), 10, fn
+        self.space = space or tuning.Space(jnp.zeros(d), tuning.Free())
+        self.compile_s, self._compiled, self.truncate = {}, {}, None
+
+    def rollout_loss(self, theta, state):
+        return self.fn(self.space.ravel(theta)) + 0.0 * jnp.sum(state.time), {"q": jnp.asarray(0.0)}
+
+
+C = jnp.asarray([0.2, -0.4, 0.1])
+W = jnp.asarray([1.0, 2.0, 0.5])
+
+
+def _step(x):  # sum_i w_i H(x_i - c_i): zero derivative everywhere it has one
+    return jnp.sum(W * (x > C).astype(x.dtype))
+
+
+def _quad(x):
+    return jnp.sum(W * (x - C) ** 2)
+
+
+def test_zeroth_order_estimate_is_the_smoothed_gradient_of_a_step_and_first_order_misses_it():
+    y, sigma, pairs = np.asarray([0.3, -0.5, 0.4]), 0.25, 20_000
+    exact = np.asarray(W) * stats.norm.pdf((y - np.asarray(C)) / sigma) / sigma  # d/dy E[H(y + s eps - c)]
+    obj = _Fn(_step, 3)
+    prob = tuning.Problem(obj, batch_size=2)
+    eps = jax.random.normal(jax.random.PRNGKey(3), (pairs, 3), jnp.float64)
+    mask = jnp.zeros(3, bool)
+    ys, thetas = smoothing._perturb(jnp.asarray(y), eps, sigma, mask)
+    (losses, _), grads = obj.population_value_and_grad(thetas, prob.draw(jax.random.PRNGKey(0)))
+    g1, g0 = smoothing._estimates(losses, grads, ys, eps, sigma, mask)
+    np.testing.assert_array_equal(np.asarray(g1), 0.0)  # AD of a step: zero
+    # standard error of the mean of (dL / 2 sigma) eps: |dL| <= sum(W), so <= 3.5 / (2 sigma sqrt(pairs))
+    se = float(np.sum(np.asarray(W))) / (2 * sigma * np.sqrt(pairs))
+    np.testing.assert_allclose(np.asarray(g0), exact, atol=4 * se)
+    assert np.linalg.norm(exact) > 20 * se  # the comparison can fail: the signal is far above the noise
+
+
+def test_both_estimates_of_a_quadratic_are_its_gradient():
+    y, sigma, pairs = jnp.asarray([0.3, -0.5, 0.4]), 0.2, 4000
+    exact = np.asarray(2 * W * (y - C))
+    obj = _Fn(_quad, 3)
+    st = tuning.Problem(obj, batch_size=2).draw(jax.random.PRNGKey(0))
+    eps = jax.random.normal(jax.random.PRNGKey(4), (pairs, 3), jnp.float64)
+    mask = jnp.zeros(3, bool)
+    ys, thetas = smoothing._perturb(y, eps, sigma, mask)
+    (losses, _), grads = obj.population_value_and_grad(thetas, st)
+    # population_value_and_grad is value_and_grad per vector
+    (l0, _), gr0 = obj.value_and_grad(obj.space.unravel(thetas[5]), st)
+    np.testing.assert_allclose(losses[5], l0, rtol=1e-12)
+    np.testing.assert_allclose(grads[5], obj.space.ravel(gr0), rtol=1e-12)
+    g1, g0 = smoothing._estimates(losses, grads, ys, eps, sigma, mask)
+    np.testing.assert_allclose(np.asarray(g1), exact, rtol=1e-10)  # antithetic pairs: exact for a quadratic
+    # (L+ - L-) / 2 sigma = g . eps exactly, so g0 = mean((g . eps) eps): unbiased, error ~ |g| / sqrt(pairs)
+    np.testing.assert_allclose(np.asarray(g0), exact, atol=5 * np.linalg.norm(exact) / np.sqrt(pairs))
+
+
+def _staircase(x):
+    # a quadratic bowl quantised into flat terraces 0.05 wide: the derivative is 0 almost everywhere
+    return jnp.sum(jnp.floor(20.0 * (x - 1.0) ** 2) / 20.0)
+
+
+@pytest.mark.parametrize("alpha, moves", [(0.5, True), (0.0, True), (1.0, False)])
+def test_smoothed_descends_a_staircase_that_the_simulations_derivative_cannot(alpha, moves):
+    obj = _Fn(_staircase, 3)
+    prob = tuning.Problem(obj, batch_size=2)
+    val = prob.draw(jax.random.PRNGKey(9), 2)
+    x0 = jnp.zeros(3)  # loss 3.0, the optimum 0 at x = 1
+    m = smoothing.smoothed(optax.adam(0.05), pairs=4, sigma=0.2, alpha=alpha)
+    res = tuning.run(m, prob, x0, max_iters=60, validation=val)
+    if moves:
+        assert res.best_val < 0.2, res.best_val
+        assert np.all(np.abs(res.x - 1.0) < 0.3)
+    else:  # the first-order estimate alone is the derivative of the terraces: zero, no step
+        assert res.best_val == pytest.approx(3.0) and np.allclose(res.x, 0.0)
+    plain = tuning.run(tuning.methods.gradient(optax.adam(0.05)), prob, x0, max_iters=20, validation=val)
+    assert plain.best_val == pytest.approx(3.0)  # the plain gradient method does not move either
+
+
+def test_cost_accounting_projection_and_forward_only_mode():
+    space = tuning.Space(jnp.ones(3), tuning.LogScale(0.1, 10.0))  # box coordinates with projected=True
+
+    class Loud(_Fn):
+        def population_value_and_grad(self, vecs, state):
+            raise AssertionError("alpha = 0 must not run a reverse pass")
+
+    obj = Loud(lambda x: jnp.sum((x - 50.0) ** 2), 3, space=space)  # theta = 50: z = 2 - 4e-22, the bound
+    prob = tuning.Problem(obj, batch_size=3)
+    m = smoothing.smoothed(optax.sgd(5.0), pairs=2, sigma=0.5, alpha=0.0, projected=True, batch_size=3)
+    res = tuning.run(m, prob, jnp.zeros(3), max_iters=20)
+    assert res.env_steps == 20 * m.cost(prob) == 20 * 2 * 2 * 3 * 10  # 2K rollouts of 3 envs x 10 steps
+    assert [h["env_steps"] for h in res.history][:2] == [120, 240]
+    z = 4 * jax.nn.sigmoid(res.x) - 2  # the box coordinate: clipped to [-2, 2], so at the bound, not past it
+    assert np.all(np.asarray(z) <= 2.0 + 1e-9) and np.max(np.asarray(z)) > 1.999 and np.mean(np.asarray(z)) > 1.0
+    # with a reverse pass the cost is the gradient's (2x with time-parallel windows: Problem.gradient_env_steps)
+    m1 = smoothing.smoothed(pairs=3, alpha=0.5)
+    assert m1.cost(prob) == 2 * 3 * prob.gradient_env_steps(3)
+    info = smoothing.smoothed(pairs=2, sigma=lambda i: 0.3 / (1 + i), alpha=0.5).update(
+        tuning.Problem(_Fn(_quad, 3), batch_size=2), smoothing.smoothed(pairs=2).init(
+            tuning.Problem(_Fn(_quad, 3), batch_size=2), jnp.zeros(3), None), jax.random.PRNGKey(0))[1]
+    assert info["sigma"] == pytest.approx(0.3) and -1 <= info["cos_fo_zo"] <= 1 and info["env_steps"] == 2 * 2 * 20
+    for bad in (dict(pairs=0), dict(alpha=1.5), dict(alpha=-0.1), dict(sigma=0.0)):
+        with pytest.raises(ValueError):
+            smoothing.smoothed(**bad)
+    assert tuning.METHODS["smoothed"] is smoothing.smoothed
+
+
+def test_projected_first_order_estimate_is_the_box_coordinates_gradient_and_steps_stay_in_the_box():
+    space = tuning.Space(jnp.ones(3), tuning.LogScale(0.1, 10.0))
+    obj = _Fn(lambda th: jnp.sum(W * (th - C) ** 2), 3, space=space)
+    prob = tuning.Problem(obj, batch_size=2)
+    m = smoothing.smoothed(optax.sgd(0.0), pairs=2, sigma=1e-5, alpha=1.0, clip_norm=None, projected=True)
+    st = m.init(prob, jnp.asarray([0.3, -1.0, 2.0]), None)
+    _, info = m.update(prob, st, jax.random.PRNGKey(0))
+    mask = jnp.ones(3, bool)
+    dz = jax.grad(lambda z: obj.fn(smoothing._from_box(z, mask)))(st["y"])  # dL/dz at the centre
+    assert info["fo_norm"] == pytest.approx(float(jnp.linalg.norm(dz)), rel=1e-6)
+    # a large step towards a target beyond the bound: the box coordinate itself is clipped to [-2, 2]
+    far = _Fn(lambda th: -jnp.sum(th), 3, space=space)
+    mb = smoothing.smoothed(optax.sgd(10.0), pairs=2, sigma=0.1, alpha=1.0, clip_norm=None, projected=True)
+    pb = tuning.Problem(far, batch_size=2)
+    s = mb.init(pb, jnp.zeros(3), None)
+    for i in range(3):
+        s, _ = mb.update(pb, s, jax.random.PRNGKey(i))
+    np.testing.assert_allclose(np.asarray(s["y"]), 2.0)
