@@ -25,6 +25,12 @@ Methods (``--methods``):
   geometric factors 1/4..4, each on its own fresh envs; the answer is the best of K on validation;
 - ``many_proj``: ``many`` as projected descent; with ``--init-spread S`` the learners but the first start at
   random points around the start (multi-start: a plateau one learner stalls on, another may not reach);
+- ``smooth_proj``: projected Adam on the randomized-smoothing objective E[L(y + sigma eps)]
+  (:func:`impedax.tuning.smoothing.smoothed`): ``--smooth-pairs`` K antithetic pairs per iteration on one batch
+  of ``--smooth-envs`` fresh envs (default --grad-envs / 2K: the env-steps of one gradient), the estimate
+  ``--smooth-alpha`` x (mean derivative at the 2K points) + (1 - alpha) x (finite differences of the pairs), sigma
+  ``--smooth-sigma`` (box units) annealed to a tenth; ``smooth_fo_proj``: the same with alpha = 1 (the
+  derivatives only); ``es_proj``: alpha = 0 (the values only, forward rollouts: a black-box method);
 - ``cmaes`` (full covariance, skipped above 100 parameters), ``sep_cmaes`` (diagonal, any dimension),
   ``random`` (uniform in the box), ``bo`` (Gaussian process, sequential; skipped above 50 parameters): P
   candidates per generation on ``--n-envs`` fresh envs.
@@ -315,9 +321,12 @@ def run_task(name, a, out: Path):
         nominal = method_of(m) not in SOFT and any(method_of(x) in SOFT for x in a.methods)
         gobj = obj if nominal else grad_obj
         prob = tuning.Problem(gobj if grad else obj, batch_size=bs, key=jax.random.PRNGKey(a.seed + 1))
+        # validation at least every black-box generation's env-steps (es_proj's iterations are small: scoring each
+        # on the validation batch would cost more than the iteration)
+        every = max(1, (P * a.n_envs * a.horizon) // meth.cost(prob)) if method_of(m) == "es_proj" else 1
         t0 = time.perf_counter()
         r = tuning.run(meth, prob, x0, budget_env_steps=budget, time_limit_s=a.method_time_s or None,
-                       max_iters=a.bo_max_evals if m == "bo" else None, validation=val, val_pad=P,
+                       max_iters=a.bo_max_evals if m == "bo" else None, validation=val, val_pad=P, eval_every=every,
                        val_objective=obj, key=jax.random.PRNGKey(a.seed + 7), warmup=not a.no_warmup)
         runs[m] = r
         results[m] = dict(final_loss=r.best_val, env_steps=r.env_steps, wall_s=r.wall_s, stopped=r.stopped,
@@ -370,6 +379,8 @@ def run_task(name, a, out: Path):
     for m, r in runs.items():  # the iterate's own validation loss (not the best so far) and its training loss
         curves[m]["val"] = [float(np.nanmin(h["val"])) for h in r.history if "val" in h]
         curves[m]["train_loss"] = [h["loss"] for h in r.history if "val" in h]
+        if method_of(m) in SMOOTHED and method_of(m) != "es_proj":  # how far the derivatives are from L_sigma's slope
+            curves[m]["cos_fo_zo"] = [h["info"].get("cos_fo_zo") for h in r.history if "val" in h]
     plot_curves(f"{name} ({a.params}, {d} parameters)", curves, results.get("default", {}).get("final_loss"),
                 out / f"curves_{name}.png")
     return dict(description=desc, params=a.params, init=a.init, remat=ck, solver_grad=a.solver_grad,

@@ -4,6 +4,7 @@ import json
 import subprocess
 import sys
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -293,6 +294,18 @@ def test_tune_command_wiring(tmp_path, monkeypatch, capsys):
     assert cli.main(["tune", "--task", "wipe", "--envs", "1", "--steps", "20", "--iterations", "2", "--eval-envs", "1",
                      "--eval-steps", "50", "--dynamics-grad", "tree_constraints", "--out", str(tmp_path / "w")]) == 0
     assert seen["dynamics_grad"] == "tree_constraints" and seen["backend"] == "mjx"
+
+    # --method smoothed runs tuning.smoothing.smoothed through the driver (here replaced: its tests are test_smoothing's)
+    def fake_run(method, problem, **kw):
+        seen.update(method=method.name, cost=method.cost(problem), batch=problem.batch_size, iters=kw["max_iters"])
+        x = np.asarray(problem.space.ravel(problem.space.init()))
+        return SimpleNamespace(params=Gains.default(), x=x, best_val=1.0, stopped="iterations", compile_s=0.0,
+                               history=[dict(iteration=0, loss=1.0, env_steps=seen["cost"], wall_s=0.1, best_val=1.0)])
+
+    monkeypatch.setattr(tuning, "run", fake_run)
+    assert cli.main(["tune", "--task", "wipe", "--envs", "2", "--steps", "20", "--iterations", "3", "--eval-envs", "1",
+                     "--eval-steps", "50", "--method", "smoothed", "--projected", "--out", str(tmp_path / "s")]) == 0
+    assert seen["method"] == "smoothed" and seen["iters"] == 3 and seen["cost"] == 2 * 2 * 2 * 20  # 2K = 4 rollouts
 
 
 def test_bench_builtin(tmp_path, capsys):

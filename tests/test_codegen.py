@@ -63,3 +63,28 @@ def test_the_backends_compile_with_the_options(monkeypatch, panda, backend):
     monkeypatch.setattr(codegen, "options", lambda platform=None: dict(BOGUS))
     with pytest.raises(Exception, match="xla_cpu_impedax_no_such_option"):
         rollout(env, state, n_steps=2)
+
+
+def test_the_tuning_objective_compiles_with_the_options(monkeypatch):
+    """``tuning.Objective``'s programs (value, gradients, populations) go through ``options()`` too."""
+    import jax.numpy as jnp
+
+    from impedax import tuning
+
+    class Quadratic(tuning.Objective):  # the real compiled-call plumbing, no simulation
+        def __init__(self):
+            self.space, self.n_steps, self.truncate = tuning.Space(jnp.zeros(2), tuning.Free()), 1, None
+            self.env = type("E", (), {"engine": type("G", (), {"traceable": True})(), "impl": "jax",
+                                      "model": type("M", (), {"opt": type("O", (), {"iterations": 1})()})()})()
+            self.compile_s, self._compiled = {}, {}
+
+        def rollout_loss(self, theta, state):
+            return jnp.sum((self.space.ravel(theta) - state) ** 2), {}
+
+    state = jnp.ones(2)
+    assert float(Quadratic().value(jnp.zeros(2), state)[0]) == 2.0
+    monkeypatch.setattr(codegen, "options", lambda platform=None: dict(BOGUS))
+    for call in (lambda o: o.value(jnp.zeros(2), state), lambda o: o.value_and_grad(jnp.zeros(2), state),
+                 lambda o: o.population(jnp.zeros((3, 2)), state)):
+        with pytest.raises(Exception, match="xla_cpu_impedax_no_such_option"):
+            call(Quadratic())

@@ -169,11 +169,13 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--iterations", type=_positive_int, default=20, help="optimizer iterations")
     t.add_argument("--lr", type=_float, default=0.05, help="learning rate (log-gain units)")
     t.add_argument("--optimizer", choices=("adam", "sgd", "adamw"), default="adam", help="optax optimizer")
-    t.add_argument("--method", choices=("gradient", "many", "cmaes", "sep_cmaes", "snes", "random", "bo"),
+    t.add_argument("--method", choices=("gradient", "many", "smoothed", "cmaes", "sep_cmaes", "snes", "random", "bo"),
                    default="gradient", help="tuning method (impedax.tuning): 'gradient' descends with --optimizer "
                    "on a fixed env batch; the others run through impedax.tuning.run with fresh envs every "
-                   "iteration ('many': 8 --optimizer learners at --lr x 1/4..4; black-box: 16 candidates per "
-                   "generation), --iterations iterations, the answer chosen on a validation batch")
+                   "iteration ('many': 8 --optimizer learners at --lr x 1/4..4; 'smoothed': --optimizer on the "
+                   "randomized-smoothing loss, 2 antithetic pairs of perturbations (sigma 0.3) per iteration, half "
+                   "derivatives, half finite differences (tuning.smoothing; for contact tasks); black-box: 16 "
+                   "candidates per generation), --iterations iterations, the answer chosen on a validation batch")
     t.add_argument("--truncate", type=_positive_int, default=None, help="truncated BPTT every k steps")
     t.add_argument("--checkpoint", action="store_true", help="jax.checkpoint each step (bounded memory)")
     t.add_argument("--parallel", action="store_true",

@@ -34,6 +34,8 @@ def _run_method(args, tuning, obj, opt, B, val, out):
     m = args.method
     if m == "many":
         meth = tuning.methods.many(8, opt, lr_scales=np.geomspace(0.25, 4.0, 8), projected=args.projected)
+    elif m == "smoothed":
+        meth = tuning.smoothing.smoothed(opt, pairs=2, sigma=0.3, alpha=0.5, projected=args.projected)
     else:
         meth = tuning.METHODS[m](**({} if m == "bo" else dict(popsize=16)))
     r = tuning.run(meth, tuning.Problem(obj, batch_size=B, key=jax.random.PRNGKey(args.seed + 1)), max_iters=args.iterations,
@@ -54,8 +56,8 @@ def run_tune(args) -> int:
         raise UsageError("--parallel needs --truncate K (the window length in steps)")
     if args.parallel and args.steps % args.truncate:
         raise UsageError(f"--parallel: --truncate {args.truncate} must divide --steps {args.steps}")
-    if args.projected and getattr(args, "method", "gradient") not in ("gradient", "many"):
-        raise UsageError(f"--projected is for the gradient methods (gradient, many), not {args.method!r}")
+    if args.projected and getattr(args, "method", "gradient") not in ("gradient", "many", "smoothed"):
+        raise UsageError(f"--projected is for the gradient methods (gradient, many, smoothed), not {args.method!r}")
     _setup_jax(args)
     out = _out_dir(args)
     t_start = time.perf_counter()
