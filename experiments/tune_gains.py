@@ -404,7 +404,7 @@ def plot_curves(title, curves, default_loss, path):
 
     fig, axes = plt.subplots(1, 2, figsize=(11, 4))
     for m, c in curves.items():
-        ls = "-" if method_of(m) in GRADIENT else "--"
+        ls = "-" if method_of(m).split(" ")[0] in GRADIENT else "--"  # labels may add words after the method
         axes[0].plot(c["env_steps"], c["best_val"], ls, label=m, marker=".")
         axes[1].plot(c["wall_s"], c["best_val"], ls, label=m, marker=".")
     for ax, xl in zip(axes, ("training env-steps", "wall-clock [s] (compile and validation excluded)")):
