@@ -55,6 +55,7 @@ def test_dynamics_grad_choices_are_the_backends():
     (["tune", "--parallel"], "--parallel needs --truncate"),
     (["tune", "--parallel", "--truncate", "7", "--steps", "30"], "--truncate 7 must divide --steps 30"),
     (["tune", "--method", "cmaes", "--projected"], "--projected is for the gradient methods"),
+    (["tune", "--method", "smoothed", "--smooth-alpha", "1.5"], "--smooth-alpha must be in"),
     (["tune", "--task", "wipe", "--dynamics-grad", "tree"], "--dynamics-grad tree: dynamics_grad='tree' cannot model: contacts"),
     (["demo", "--delta-tau-max", "0"], "--delta-tau-max: expected a finite number > 0"),
 ])
@@ -306,6 +307,10 @@ def test_tune_command_wiring(tmp_path, monkeypatch, capsys):
     assert cli.main(["tune", "--task", "wipe", "--envs", "2", "--steps", "20", "--iterations", "3", "--eval-envs", "1",
                      "--eval-steps", "50", "--method", "smoothed", "--projected", "--out", str(tmp_path / "s")]) == 0
     assert seen["method"] == "smoothed" and seen["iters"] == 3 and seen["cost"] == 2 * 2 * 2 * 20  # 2K = 4 rollouts
+    assert cli.main(["tune", "--task", "wipe", "--envs", "2", "--steps", "20", "--iterations", "3", "--eval-envs", "1",
+                     "--eval-steps", "50", "--method", "smoothed", "--smooth-alpha", "0", "--truncate", "10",
+                     "--parallel", "--out", str(tmp_path / "s0")]) == 0
+    assert seen["cost"] == 2 * 2 * 2 * 20  # values only: forward rollouts, not the 2 x B x T of windowed gradients
 
 
 def test_bench_builtin(tmp_path, capsys):

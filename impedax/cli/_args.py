@@ -173,9 +173,14 @@ def build_parser() -> argparse.ArgumentParser:
                    default="gradient", help="tuning method (impedax.tuning): 'gradient' descends with --optimizer "
                    "on a fixed env batch; the others run through impedax.tuning.run with fresh envs every "
                    "iteration ('many': 8 --optimizer learners at --lr x 1/4..4; 'smoothed': --optimizer on the "
-                   "randomized-smoothing loss, 2 antithetic pairs of perturbations (sigma 0.3) per iteration, half "
-                   "derivatives, half finite differences (tuning.smoothing; for contact tasks); black-box: 16 "
-                   "candidates per generation), --iterations iterations, the answer chosen on a validation batch")
+                   "randomized-smoothing loss, 2 antithetic pairs of perturbations (sigma 0.3) per iteration, "
+                   "--smooth-alpha x their derivatives + the rest x their finite differences (tuning.smoothing); "
+                   "black-box: 16 candidates per generation), --iterations iterations, the answer chosen on a "
+                   "validation batch")
+    t.add_argument("--smooth-alpha", type=_float, default=0.5,
+                   help="--method smoothed: weight of the derivatives in [0, 1] (0: finite differences only, no "
+                        "reverse pass; measured best on the wipe; 1: derivatives only, best in free space: "
+                        "experiments/README_tuning.md)")
     t.add_argument("--truncate", type=_positive_int, default=None, help="truncated BPTT every k steps")
     t.add_argument("--checkpoint", action="store_true", help="jax.checkpoint each step (bounded memory)")
     t.add_argument("--parallel", action="store_true",

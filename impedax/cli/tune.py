@@ -35,7 +35,7 @@ def _run_method(args, tuning, obj, opt, B, val, out):
     if m == "many":
         meth = tuning.methods.many(8, opt, lr_scales=np.geomspace(0.25, 4.0, 8), projected=args.projected)
     elif m == "smoothed":
-        meth = tuning.smoothing.smoothed(opt, pairs=2, sigma=0.3, alpha=0.5, projected=args.projected)
+        meth = tuning.smoothing.smoothed(opt, pairs=2, sigma=0.3, alpha=args.smooth_alpha, projected=args.projected)
     else:
         meth = tuning.METHODS[m](**({} if m == "bo" else dict(popsize=16)))
     r = tuning.run(meth, tuning.Problem(obj, batch_size=B, key=jax.random.PRNGKey(args.seed + 1)), max_iters=args.iterations,
@@ -58,6 +58,8 @@ def run_tune(args) -> int:
         raise UsageError(f"--parallel: --truncate {args.truncate} must divide --steps {args.steps}")
     if args.projected and getattr(args, "method", "gradient") not in ("gradient", "many", "smoothed"):
         raise UsageError(f"--projected is for the gradient methods (gradient, many, smoothed), not {args.method!r}")
+    if not 0.0 <= args.smooth_alpha <= 1.0:
+        raise UsageError(f"--smooth-alpha must be in [0, 1], got {args.smooth_alpha}")
     _setup_jax(args)
     out = _out_dir(args)
     t_start = time.perf_counter()
