@@ -12,7 +12,6 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 import pytest
-from scipy import stats
 
 from impedax import tuning
 from impedax.tuning import smoothing
@@ -59,7 +58,8 @@ def _quad(x):
 
 def test_zeroth_order_estimate_is_the_smoothed_gradient_of_a_step_and_first_order_misses_it():
     y, sigma, pairs = np.asarray([0.3, -0.5, 0.4]), 0.25, 20_000
-    exact = np.asarray(W) * stats.norm.pdf((y - np.asarray(C)) / sigma) / sigma  # d/dy E[H(y + s eps - c)]
+    u = (y - np.asarray(C)) / sigma
+    exact = np.asarray(W) * np.exp(-0.5 * u * u) / np.sqrt(2 * np.pi) / sigma  # d/dy E[H(y + s eps - c)] = w phi(u) / s
     obj = _Fn(_step, 3)
     prob = tuning.Problem(obj, batch_size=2)
     eps = jax.random.normal(jax.random.PRNGKey(3), (pairs, 3), jnp.float64)
