@@ -30,7 +30,9 @@ Methods (``--methods``):
   of ``--smooth-envs`` fresh envs (default --grad-envs / 2K: the env-steps of one gradient), the estimate
   ``--smooth-alpha`` x (mean derivative at the 2K points) + (1 - alpha) x (finite differences of the pairs), sigma
   ``--smooth-sigma`` (box units) annealed to a tenth; ``smooth_fo_proj``: the same with alpha = 1 (the
-  derivatives only); ``es_proj``: alpha = 0 (the values only, forward rollouts: a black-box method);
+  derivatives only); ``smooth_auto_proj``: alpha chosen every iteration (``alpha="auto"``: from how far the
+  derivatives persistently disagree with the finite differences); ``es_proj``: alpha = 0 (the values only,
+  forward rollouts: a black-box method);
 - ``cmaes`` (full covariance, skipped above 100 parameters), ``sep_cmaes`` (diagonal, any dimension),
   ``random`` (uniform in the box), ``bo`` (Gaussian process, sequential; skipped above 50 parameters): P
   candidates per generation on ``--n-envs`` fresh envs.
@@ -69,10 +71,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _tune_tasks import PARAMS, TASKS, build_env, parameterise  # noqa: E402
 
 METHODS = ("default", "adam", "adam_proj", "adam_soft", "adam_proj_soft", "many", "many_proj", "smooth_proj",
-           "smooth_fo_proj", "cmaes", "sep_cmaes", "es_proj", "random", "bo")
+           "smooth_fo_proj", "smooth_auto_proj", "cmaes", "sep_cmaes", "es_proj", "random", "bo")
 BLACKBOX = ("cmaes", "sep_cmaes", "es_proj", "random", "bo")
-GRADIENT = ("adam", "adam_proj", "adam_soft", "adam_proj_soft", "many", "many_proj", "smooth_proj", "smooth_fo_proj")
-SMOOTHED = ("smooth_proj", "smooth_fo_proj", "es_proj")  # tuning.smoothing.smoothed: 2K perturbed rollouts
+GRADIENT = ("adam", "adam_proj", "adam_soft", "adam_proj_soft", "many", "many_proj", "smooth_proj", "smooth_fo_proj",
+            "smooth_auto_proj")
+SMOOTHED = ("smooth_proj", "smooth_fo_proj", "smooth_auto_proj", "es_proj")  # tuning.smoothing.smoothed: 2K perturbed rollouts
 MANY = ("many", "many_proj")  # K learners: K x the gradient budget
 SOFT = ("adam_soft", "adam_proj_soft")  # differentiate the softened model / loss
 
@@ -83,7 +86,7 @@ def parse(argv=None):
     p.add_argument("--tasks", default="panda_track,iiwa_track,panda_wipe")
     p.add_argument("--params", default="gains", choices=PARAMS, help="parameterisation")
     p.add_argument("--knots", type=int, default=16, help="knots of the schedule parameterisation")
-    p.add_argument("--methods", default=",".join(m for m in METHODS if m not in SOFT + SMOOTHED + ("adam_proj", "many_proj", "smooth_fo_proj")),
+    p.add_argument("--methods", default=",".join(m for m in METHODS if m not in SOFT + SMOOTHED + ("adam_proj", "many_proj")),
                    help="comma-separated; a gradient method may name its own learning rate: adam:0.5")
     p.add_argument("--n-envs", type=int, default=256, help="envs per black-box evaluation (and per validation)")
     p.add_argument("--grad-envs", type=int, default=32, help="fresh envs per gradient step")
@@ -110,7 +113,8 @@ def parse(argv=None):
                    help="smoothed methods: smoothing scale [y units: box units of [-2, 2] for bounded gains], "
                         "annealed linearly to a tenth over the schedule")
     p.add_argument("--smooth-alpha", type=float, default=0.5,
-                   help="smooth_proj: weight of the first-order estimate (smooth_fo_proj: 1, es_proj: 0)")
+                   help="smooth_proj: weight of the first-order estimate (smooth_fo_proj: 1, smooth_auto_proj: "
+                        "chosen per iteration, es_proj: 0)")
     p.add_argument("--box", type=float, default=6.0, help="random search / BO box [-box, box] per coordinate")
     p.add_argument("--bo-max-evals", type=int, default=64, help="cap on BO evaluations (GP cost grows)")
     p.add_argument("--method-time-s", type=float, default=45.0, help="wall-clock cap per method (0: none)")
@@ -170,6 +174,8 @@ def parse(argv=None):
         p.error("--grad-iters must be >= 1")
     if a.smooth_pairs < 1 or not a.smooth_sigma > 0 or not 0.0 <= a.smooth_alpha <= 1.0:
         p.error("--smooth-pairs >= 1, --smooth-sigma > 0, --smooth-alpha in [0, 1]")
+    if "smooth_auto_proj" in map(method_of, a.methods) and a.smooth_pairs < 2:
+        p.error("smooth_auto_proj needs --smooth-pairs >= 2 (the spread of the pairs' estimates)")
     if a.smooth_envs is None:
         a.smooth_envs = max(1, a.grad_envs // (2 * a.smooth_pairs))
     return a
@@ -200,7 +206,7 @@ def make_method(label, a, n_iters, d):
     if name in ("adam", "adam_proj", "adam_soft", "adam_proj_soft"):
         return tuning.methods.gradient(optax.adam(sched), name=label, projected=name in ("adam_proj", "adam_proj_soft"))
     if name in SMOOTHED:
-        alpha = dict(smooth_fo_proj=1.0, es_proj=0.0).get(name, a.smooth_alpha)
+        alpha = dict(smooth_fo_proj=1.0, smooth_auto_proj="auto", es_proj=0.0).get(name, a.smooth_alpha)
         sig = optax.linear_schedule(a.smooth_sigma, a.smooth_sigma / 10, max(1, n_iters))
         return tuning.smoothing.smoothed(optax.adam(sched), pairs=a.smooth_pairs, sigma=sig, alpha=alpha,
                                          batch_size=a.smooth_envs, name=label, projected=True)
@@ -381,6 +387,7 @@ def run_task(name, a, out: Path):
         curves[m]["train_loss"] = [h["loss"] for h in r.history if "val" in h]
         if method_of(m) in SMOOTHED and method_of(m) != "es_proj":  # how far the derivatives are from L_sigma's slope
             curves[m]["cos_fo_zo"] = [h["info"].get("cos_fo_zo") for h in r.history if "val" in h]
+            curves[m]["alpha"] = [h["info"].get("alpha") for h in r.history if "val" in h]
     plot_curves(f"{name} ({a.params}, {d} parameters)", curves, results.get("default", {}).get("final_loss"),
                 out / f"curves_{name}.png")
     return dict(description=desc, params=a.params, init=a.init, remat=ck, solver_grad=a.solver_grad,

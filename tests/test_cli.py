@@ -56,6 +56,7 @@ def test_dynamics_grad_choices_are_the_backends():
     (["tune", "--parallel", "--truncate", "7", "--steps", "30"], "--truncate 7 must divide --steps 30"),
     (["tune", "--method", "cmaes", "--projected"], "--projected is for the gradient methods"),
     (["tune", "--method", "smoothed", "--smooth-alpha", "1.5"], "--smooth-alpha must be in"),
+    (["tune", "--method", "smoothed", "--smooth-alpha", "fast"], "--smooth-alpha: expected a number"),
     (["tune", "--task", "wipe", "--dynamics-grad", "tree"], "--dynamics-grad tree: dynamics_grad='tree' cannot model: contacts"),
     (["demo", "--delta-tau-max", "0"], "--delta-tau-max: expected a finite number > 0"),
 ])
@@ -311,6 +312,10 @@ def test_tune_command_wiring(tmp_path, monkeypatch, capsys):
                      "--eval-steps", "50", "--method", "smoothed", "--smooth-alpha", "0", "--truncate", "10",
                      "--parallel", "--out", str(tmp_path / "s0")]) == 0
     assert seen["cost"] == 2 * 2 * 2 * 20  # values only: forward rollouts, not the 2 x B x T of windowed gradients
+    assert cli.main(["tune", "--task", "wipe", "--envs", "2", "--steps", "20", "--iterations", "3", "--eval-envs", "1",
+                     "--eval-steps", "50", "--method", "smoothed", "--smooth-alpha", "auto", "--truncate", "10",
+                     "--parallel", "--out", str(tmp_path / "sa")]) == 0
+    assert seen["cost"] == 2 * 2 * 2 * 2 * 20  # 'auto' weighs the derivatives in: the windowed reverse pass
 
 
 def test_bench_builtin(tmp_path, capsys):

@@ -161,3 +161,58 @@ def test_projected_first_order_estimate_is_the_box_coordinates_gradient_and_step
     for i in range(3):
         s, _ = mb.update(pb, s, jax.random.PRNGKey(i))
     np.testing.assert_allclose(np.asarray(s["y"]), 2.0)
+
+
+def _sawtooth(x):
+    # terraces of a bowl in u = (x - 1)^2, each tilted the wrong way: the derivative says "away from the optimum"
+    # (dL/du = -0.5 on every terrace) while the loss falls 0.5 h per terrace towards it (smoothed dL/du = +0.5)
+    u = (x - 1.0) ** 2
+    fl = jnp.floor(u / 0.05) * 0.05
+    return jnp.sum(fl - 0.5 * (u - fl))
+
+
+@pytest.mark.parametrize("fn, trusted", [(_quad, True), (_sawtooth, False)])
+def test_auto_alpha_trusts_exact_derivatives_and_not_wrong_ones(fn, trusted):
+    obj = _Fn(fn, 3)
+    prob = tuning.Problem(obj, batch_size=2)
+    val = prob.draw(jax.random.PRNGKey(9), 2)
+    x0 = jnp.zeros(3)
+    start = float(fn(x0))
+    m = smoothing.smoothed(optax.adam(0.05), pairs=4, sigma=0.2, alpha="auto")
+    res = tuning.run(m, prob, x0, max_iters=60, validation=val)
+    alphas = np.asarray([h["info"]["alpha"] for h in res.history])
+    assert np.all((alphas >= 0) & (alphas <= 1))
+    assert res.best_val < 0.05 * start, res.best_val  # descends both
+    if trusted:  # the derivatives agree with the finite differences within their noise: mostly the derivatives
+        assert alphas.mean() > 0.8, alphas.mean()
+    else:  # a persistent disagreement: mostly the finite differences
+        assert alphas.mean() < 0.35, alphas.mean()
+        wrong = tuning.run(smoothing.smoothed(optax.adam(0.05), pairs=4, sigma=0.2, alpha=1.0), prob, x0,
+                           max_iters=60, validation=val)
+        assert wrong.best_val > 0.9 * start  # the derivatives alone climb the terraces' tilt: the test can fail
+    assert m.cost(prob) == 2 * 4 * prob.gradient_env_steps(2)  # 'auto' always runs the reverse pass
+
+
+def test_auto_alpha_memory_is_an_ema_whose_variance_factor_matches_monte_carlo():
+    beta, n = 0.9, 40_000
+    rng = np.random.default_rng(0)
+    x = rng.standard_normal((n, 30))
+    ema = np.zeros(n)
+    for t in range(1, 31):  # the bias-corrected EMA of i.i.d. unit-variance samples, simulated
+        ema = beta * ema + (1 - beta) * x[:, t - 1]
+        c_mc = np.var(ema / (1 - beta ** t))
+        if t in (1, 2, 5, 30):
+            # constant inputs d = D, v0 = V, v1 = 0 for t iterations: alpha = c V / (c V + max(D^2 - c V, 0))
+            mem = dict(d=jnp.zeros(1), v1=jnp.asarray(0.0), v0=jnp.asarray(0.0), t=jnp.asarray(0))
+            for _ in range(t):
+                mem, a, b2 = smoothing._auto_alpha(mem, jnp.asarray([1.0]), jnp.asarray(0.0), jnp.asarray(0.5), beta)
+            want = c_mc * 0.5 / (c_mc * 0.5 + max(1.0 - c_mc * 0.5, 0.0))
+            assert float(a) == pytest.approx(want, rel=0.03), (t, float(a), want)
+            assert float(b2) == pytest.approx(max(1.0 - c_mc * 0.5, 0.0), rel=0.03, abs=0.01)
+    # no disagreement at all: both estimates trusted by their variances alone
+    mem = dict(d=jnp.zeros(2), v1=jnp.asarray(0.0), v0=jnp.asarray(0.0), t=jnp.asarray(0))
+    _, a, _ = smoothing._auto_alpha(mem, jnp.zeros(2), jnp.asarray(1.0), jnp.asarray(3.0), beta)
+    assert float(a) == pytest.approx(0.75)
+    for bad in (dict(alpha="auto", pairs=1), dict(alpha="fast"), dict(alpha="auto", alpha_memory=1.0)):
+        with pytest.raises(ValueError):
+            smoothing.smoothed(**bad)

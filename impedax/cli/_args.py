@@ -65,6 +65,11 @@ def _positive_float(s: str) -> float:
     return _parse(s, float, "a number", lambda v: 0.0 < v < float("inf"), "a finite number > 0")
 
 
+def _alpha(text):
+    """A float, or the word 'auto' (tuning.smoothing's per-iteration choice)."""
+    return "auto" if text.strip().lower() == "auto" else _float(text)
+
+
 def _float(s: str) -> float:
     return _parse(s, float, "a number", math.isfinite, "a finite number")
 
@@ -177,10 +182,11 @@ def build_parser() -> argparse.ArgumentParser:
                    "--smooth-alpha x their derivatives + the rest x their finite differences (tuning.smoothing); "
                    "black-box: 16 candidates per generation), --iterations iterations, the answer chosen on a "
                    "validation batch")
-    t.add_argument("--smooth-alpha", type=_float, default=0.5,
+    t.add_argument("--smooth-alpha", type=_alpha, default=0.5,
                    help="--method smoothed: weight of the derivatives in [0, 1] (0: finite differences only, no "
                         "reverse pass; measured best on the wipe; 1: derivatives only, best in free space: "
-                        "experiments/README_tuning.md)")
+                        "experiments/README_tuning.md), or 'auto': chosen every iteration from how far the "
+                        "derivatives persistently disagree with the finite differences")
     t.add_argument("--truncate", type=_positive_int, default=None, help="truncated BPTT every k steps")
     t.add_argument("--checkpoint", action="store_true", help="jax.checkpoint each step (bounded memory)")
     t.add_argument("--parallel", action="store_true",

@@ -58,7 +58,7 @@ def run_tune(args) -> int:
         raise UsageError(f"--parallel: --truncate {args.truncate} must divide --steps {args.steps}")
     if args.projected and getattr(args, "method", "gradient") not in ("gradient", "many", "smoothed"):
         raise UsageError(f"--projected is for the gradient methods (gradient, many, smoothed), not {args.method!r}")
-    if not 0.0 <= args.smooth_alpha <= 1.0:
+    if args.smooth_alpha != "auto" and not 0.0 <= args.smooth_alpha <= 1.0:
         raise UsageError(f"--smooth-alpha must be in [0, 1], got {args.smooth_alpha}")
     _setup_jax(args)
     out = _out_dir(args)

@@ -22,6 +22,17 @@ dimension. The cosine between the two is recorded every iteration (``cos_fo_zo``
 how far the simulation's derivatives are from the smoothed loss's slope along the way. ``alpha = 0`` needs no
 reverse pass (forward rollouts only, :meth:`Objective.population`): an evolution strategy with the
 optimizer's steps, reported as a black-box method.
+
+``alpha="auto"`` chooses the weight every iteration from the same rollouts. With ``v1`` and ``v0`` the variances
+of the two estimates (the spread of the K pairs' estimates, divided by K) and ``b2`` the squared bias of the
+first-order one (``g0`` is unbiased for ``L_sigma``), ``alpha = v0 / (v0 + v1 + b2)`` minimises the expected squared
+error of the combination (the two treated as independent). Noise averages out over the optimizer's memory, bias
+does not, so the three are measured as that memory sees them: exponential moving averages (decay
+``alpha_memory``, Adam's beta1 by default, bias-corrected as Adam's moments) of ``d = g1 - g0`` and of the two
+variances, the variances scaled by the EMA's variance factor ``c``, and ``b2 = max(|EMA(d)|^2 - c (v0 + v1), 0)``:
+``alpha = c v0 / (c (v0 + v1) + b2)``. Smooth loss: ``g1`` agrees with ``g0`` within their noise, ``alpha -> 1``;
+derivatives that miss the jumps: the disagreement persists, ``b2`` grows and ``alpha -> 0``. Needs ``pairs >= 2``
+and the reverse pass.
 """
 
 from __future__ import annotations
@@ -63,14 +74,43 @@ def _estimates(losses, grads_theta, ys, eps, sigma, mask):
     return g1, g0
 
 
+@jax.jit
+def _pair_stats(grads_theta, losses, ys, eps, sigma, mask):
+    """``(d, v1, v0)``: the pairs' mean disagreement g1 - g0 and the variances of the two means (module docstring)."""
+    k = eps.shape[0]
+    g = jax.vmap(_grad_in_box, in_axes=(0, 0, None))(grads_theta, ys, mask)
+    g = jnp.where(jnp.isfinite(g), g, 0.0)
+    g1k = 0.5 * (g[:k] + g[k:])  # one first-order sample per pair (the antithetic points are not independent)
+    diff = (losses[:k] - losses[k:]) / (2.0 * sigma)
+    z = jnp.where(jnp.isfinite(diff), diff, 0.0)[:, None] * eps
+    v1 = jnp.sum(jnp.var(g1k, 0, ddof=1)) / k  # variance of the mean of K samples, summed over coordinates
+    v0 = jnp.sum(jnp.var(z, 0, ddof=1)) / k
+    return jnp.mean(g1k, 0) - jnp.mean(z, 0), v1, v0
+
+
+@jax.jit
+def _auto_alpha(mem, d, v1, v0, beta):
+    """One EMA update of (d, v1, v0) and the weight ``alpha = c v0 / (c (v0 + v1) + b2)`` (module docstring)."""
+    t = mem["t"] + 1
+    ema = {k: beta * mem[k] + (1.0 - beta) * x for k, x in (("d", d), ("v1", v1), ("v0", v0))}
+    corr = 1.0 - beta ** t  # Adam's bias correction of a zero-initialised EMA
+    dh, v1h, v0h = ema["d"] / corr, ema["v1"] / corr, ema["v0"] / corr
+    c = (1.0 - beta) * (1.0 - beta ** (2 * t)) / ((1.0 + beta) * corr * corr)  # Var(EMA) / Var(sample); 1 at t = 1
+    b2 = jnp.maximum(jnp.sum(dh * dh) - c * (v0h + v1h), 0.0)
+    den = c * (v0h + v1h) + b2
+    alpha = jnp.where(den > 0, c * v0h / jnp.where(den > 0, den, 1.0), 1.0)
+    alpha = jnp.where(jnp.isfinite(alpha), alpha, 0.0)
+    return dict(ema, t=t), alpha, b2
+
+
 def _cos(a, b):
     na, nb = float(np.linalg.norm(a)), float(np.linalg.norm(b))
     return float(np.dot(a, b) / (na * nb)) if na > 0 and nb > 0 else float("nan")
 
 
 def smoothed(optimizer: Optional[optax.GradientTransformation] = None, pairs: int = 4, sigma: Schedule = 0.3,
-             alpha: float = 0.5, clip_norm: Optional[float] = 1.0, batch_size: Optional[int] = None,
-             name: str = "smoothed", projected: bool = False) -> Method:
+             alpha: Union[float, str] = 0.5, clip_norm: Optional[float] = 1.0, batch_size: Optional[int] = None,
+             name: str = "smoothed", projected: bool = False, alpha_memory: float = 0.9) -> Method:
     """Descent on the Gaussian smoothing of the loss with the alpha-order gradient estimate (module docstring).
 
     Args:
@@ -79,20 +119,33 @@ def smoothed(optimizer: Optional[optax.GradientTransformation] = None, pairs: in
       sigma: the smoothing scale in y units (unconstrained units; box units [-2, 2] for the bounded elements
         with ``projected``), or a schedule ``iteration -> sigma`` (e.g. ``optax.linear_schedule``) to anneal it.
       alpha: weight of the first-order estimate in [0, 1] (1: the simulation's derivatives averaged over the
-        perturbations; 0: the loss values only, no reverse pass).
+        perturbations; 0: the loss values only, no reverse pass), or ``"auto"``: chosen every iteration from the
+        two estimates' spread and persistent disagreement (module docstring; needs ``pairs >= 2``).
       clip_norm: global-norm clip of the combined estimate (None: off).
       batch_size: envs per rollout (default the problem's B); one iteration simulates 2K x that many envs.
       projected: the bounded elements in box coordinates, clipped to the box (see ``methods.gradient``).
+      alpha_memory: ``alpha="auto"``: the decay of its moving averages in [0, 1) (0: this iteration alone).
 
     ``info`` per iteration: ``loss`` (mean over the 2K perturbed rollouts: an estimate of L_sigma),
-    ``env_steps``, ``grad_norm`` (of the combined estimate), ``fo_norm``, ``zo_norm`` and ``cos_fo_zo``.
+    ``env_steps``, ``grad_norm`` (of the combined estimate), ``fo_norm``, ``zo_norm``, ``cos_fo_zo`` and ``alpha``
+    (with ``"auto"`` also ``fo_var``, ``zo_var`` and ``fo_bias2``: this iteration's v1 and v0, and b2).
     """
     pairs = int(pairs)
     if pairs < 1:
         raise ValueError("pairs must be >= 1")
-    alpha = float(alpha)
-    if not 0.0 <= alpha <= 1.0:
-        raise ValueError(f"alpha must be in [0, 1], got {alpha}")
+    auto = isinstance(alpha, str)
+    if auto:
+        if alpha != "auto":
+            raise ValueError(f"alpha must be a number in [0, 1] or 'auto', got {alpha!r}")
+        if pairs < 2:
+            raise ValueError("alpha='auto' needs pairs >= 2 (the spread of the pairs' estimates)")
+        if not 0.0 <= float(alpha_memory) < 1.0:
+            raise ValueError(f"alpha_memory must be in [0, 1), got {alpha_memory}")
+    else:
+        alpha = float(alpha)
+        if not 0.0 <= alpha <= 1.0:
+            raise ValueError(f"alpha must be in [0, 1], got {alpha}")
+    reverse = auto or alpha > 0
     if not callable(sigma) and not float(sigma) > 0:
         raise ValueError(f"sigma must be > 0, got {sigma}")
     opt = _chain(optimizer, clip_norm)
@@ -106,10 +159,14 @@ def smoothed(optimizer: Optional[optax.GradientTransformation] = None, pairs: in
         x = jnp.asarray(x0, jnp.result_type(float))
         m = _mask(problem)
         y = _to_box(x, m)
-        return dict(x=_from_box(y, m), y=y, opt=opt.init(y), it=0)
+        st = dict(x=_from_box(y, m), y=y, opt=opt.init(y), it=0)
+        if auto:
+            zero = jnp.zeros((), y.dtype)
+            st["mem"] = dict(d=jnp.zeros_like(y), v1=zero, v0=zero, t=jnp.zeros((), jnp.int32))
+        return st
 
     def _rollout_steps(problem, n):
-        return problem.gradient_env_steps(n) if alpha > 0 else problem.env_steps(n)
+        return problem.gradient_env_steps(n) if reverse else problem.env_steps(n)
 
     def cost(problem):
         return 2 * pairs * _rollout_steps(problem, batch_size or problem.batch_size)
@@ -124,13 +181,21 @@ def smoothed(optimizer: Optional[optax.GradientTransformation] = None, pairs: in
         y = state["y"]
         eps = jax.random.normal(k_eps, (pairs, y.shape[0]), y.dtype)
         ys, thetas = _perturb(y, eps, jnp.asarray(s, y.dtype), m)
-        if alpha > 0:
+        if reverse:
             (losses, terms), grads = obj.population_value_and_grad(thetas, st)
         else:
             losses, terms = obj.population(thetas, st)
             grads = jnp.zeros_like(thetas)
-        g1, g0 = _estimates(losses, grads, ys, eps, jnp.asarray(s, y.dtype), m)
-        g = alpha * g1 + (1.0 - alpha) * g0
+        sj = jnp.asarray(s, y.dtype)
+        g1, g0 = _estimates(losses, grads, ys, eps, sj, m)
+        extra, new = {}, {}
+        if auto:
+            d, v1, v0 = _pair_stats(grads, losses, ys, eps, sj, m)
+            new["mem"], a, b2 = _auto_alpha(state["mem"], d, v1, v0, jnp.asarray(alpha_memory, y.dtype))
+            extra = dict(fo_var=float(v1), zo_var=float(v0), fo_bias2=float(b2))
+        else:
+            a = alpha
+        g = a * g1 + (1.0 - a) * g0
         y, opt_state = step(g, state["opt"], y)
         y = _project(y, m)
         g1n, g0n = np.asarray(g1, float), np.asarray(g0, float)
@@ -138,8 +203,8 @@ def smoothed(optimizer: Optional[optax.GradientTransformation] = None, pairs: in
         info = dict(loss=float(np.nanmean(losses)) if np.any(np.isfinite(losses)) else float("nan"),
                     env_steps=2 * pairs * _rollout_steps(problem, st.time.shape[0]),
                     grad_norm=float(np.linalg.norm(np.asarray(g, float))), fo_norm=float(np.linalg.norm(g1n)),
-                    zo_norm=float(np.linalg.norm(g0n)), cos_fo_zo=_cos(g1n, g0n), sigma=s,
+                    zo_norm=float(np.linalg.norm(g0n)), cos_fo_zo=_cos(g1n, g0n), sigma=s, alpha=float(a), **extra,
                     terms={k: float(np.nanmean(np.asarray(v, float))) for k, v in terms.items()})
-        return dict(x=_from_box(y, m), y=y, opt=opt_state, it=state["it"] + 1), info
+        return dict(x=_from_box(y, m), y=y, opt=opt_state, it=state["it"] + 1, **new), info
 
     return Method(name, init, update, cost, lambda s: s["x"][None])
