@@ -216,3 +216,16 @@ def test_auto_alpha_memory_is_an_ema_whose_variance_factor_matches_monte_carlo()
     for bad in (dict(alpha="auto", pairs=1), dict(alpha="fast"), dict(alpha="auto", alpha_memory=1.0)):
         with pytest.raises(ValueError):
             smoothing.smoothed(**bad)
+
+
+def test_auto_alpha_at_a_bound_compares_the_derivative_of_the_clipped_points():
+    # a quadratic in the box coordinate z with its minimum beyond the bound z = 2: smooth, so the derivatives are
+    # right; at the bound half of each perturbation is clipped, which the finite differences see as a flat loss
+    space = tuning.Space(jnp.ones(3), tuning.LogScale(0.1, 10.0))
+    obj = _Fn(lambda x: jnp.sum((4 * jax.nn.sigmoid(x) - 2 - 2.5) ** 2), 3, space=space)
+    prob = tuning.Problem(obj, batch_size=2)
+    m = smoothing.smoothed(optax.adam(0.1), pairs=4, sigma=0.2, alpha="auto", projected=True)
+    res = tuning.run(m, prob, jnp.zeros(3), max_iters=60)
+    np.testing.assert_allclose(np.asarray(4 * jax.nn.sigmoid(res.x) - 2), 2.0, atol=1e-3)  # at the bound
+    alphas = np.asarray([h["info"]["alpha"] for h in res.history])
+    assert alphas[-20:].mean() > 0.9, alphas[-20:].mean()  # still trusted there (unmasked derivatives: ~0.4)

@@ -29,7 +29,8 @@ first-order one (``g0`` is unbiased for ``L_sigma``), ``alpha = v0 / (v0 + v1 + 
 error of the combination (the two treated as independent). Noise averages out over the optimizer's memory, bias
 does not, so the three are measured as that memory sees them: exponential moving averages (decay
 ``alpha_memory``, Adam's beta1 by default, bias-corrected as Adam's moments) of ``d = g1 - g0`` and of the two
-variances, the variances scaled by the EMA's variance factor ``c``, and ``b2 = max(|EMA(d)|^2 - c (v0 + v1), 0)``:
+variances, the variances scaled by the EMA's variance factor ``c`` (with ``projected``, ``g1`` here is the
+derivative of the clipped points, 0 along a clipped element, as ``g0`` sees them), and ``b2 = max(|EMA(d)|^2 - c (v0 + v1), 0)``:
 ``alpha = c v0 / (c (v0 + v1) + b2)``. Smooth loss: ``g1`` agrees with ``g0`` within their noise, ``alpha -> 1``;
 derivatives that miss the jumps: the disagreement persists, ``b2`` grows and ``alpha -> 0``. Needs ``pairs >= 2``
 and the reverse pass.
@@ -79,7 +80,8 @@ def _pair_stats(grads_theta, losses, ys, eps, sigma, mask):
     """``(d, v1, v0)``: the pairs' mean disagreement g1 - g0 and the variances of the two means (module docstring)."""
     k = eps.shape[0]
     g = jax.vmap(_grad_in_box, in_axes=(0, 0, None))(grads_theta, ys, mask)
-    g = jnp.where(jnp.isfinite(g), g, 0.0)
+    # the derivative of the clipped point y_i = clip(y +- sigma eps) along y: 0 where the box clipped it (what g0 sees)
+    g = jnp.where(jnp.isfinite(g) & ~(mask & (jnp.abs(ys) >= 2.0)), g, 0.0)
     g1k = 0.5 * (g[:k] + g[k:])  # one first-order sample per pair (the antithetic points are not independent)
     diff = (losses[:k] - losses[k:]) / (2.0 * sigma)
     z = jnp.where(jnp.isfinite(diff), diff, 0.0)[:, None] * eps
