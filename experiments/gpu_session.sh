@@ -100,8 +100,9 @@ want tmany_wipe && part tmany_wipe ${TS:-420} tune_gains.py --tasks panda_wipe -
 # session 15 (CPU, results/cpu/swipe_*): descent on the randomized-smoothing loss (impedax.tuning.smoothing): K = 2
 # antithetic pairs of 16 envs per iteration (the env-steps of one 64-env gradient), the alpha-order estimate
 # (SW_A x derivatives + (1 - SW_A) x the pairs' differences), against projected Adam, the same estimate from the
-# values only (es_proj, black-box) and CMA-ES with 10x the env-steps
-want swipe && part swipe ${TS:-540} tune_gains.py --tasks panda_wipe --params gains $X14 --grad-envs 64 --grad-iters ${SW_IT:-120} --bb-budget-env-steps 46080000 --dynamics-grad tree_constraints --smooth-alpha ${SW_A:-0.2} --methods ${SW_M:-default,adam_proj,smooth_proj,es_proj,cmaes}
+# values only (es_proj, black-box) and CMA-ES with 10x the env-steps; session 16: the weight chosen by the estimator
+# (smooth_auto_proj, alpha="auto") in the default list; SW_M=...,smooth_proj,... adds the fixed SW_A
+want swipe && part swipe ${TS:-540} tune_gains.py --tasks panda_wipe --params gains $X14 --grad-envs 64 --grad-iters ${SW_IT:-120} --bb-budget-env-steps 46080000 --dynamics-grad tree_constraints --smooth-alpha ${SW_A:-0.2} --methods ${SW_M:-default,adam_proj,smooth_auto_proj,es_proj,cmaes}
 echo total $SECONDS s
 # session 12: MJX's values with the derivatives of impedax.tree's rigid-body dynamics (MJXBackend.dynamics_grad =
 # "tree", impedax.sim.tree_grad: the reverse pass no longer runs through MJX's smooth dynamics or solver). tgrad: one
