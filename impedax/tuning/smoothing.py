@@ -30,8 +30,8 @@ error of the combination (the two treated as independent). Noise averages out ov
 does not, so the three are measured as that memory sees them: exponential moving averages (decay
 ``alpha_memory``, Adam's beta1 by default, bias-corrected as Adam's moments) of ``d = g1 - g0`` and of the two
 variances, the variances scaled by the EMA's variance factor ``c`` (with ``projected``, ``g1`` here is the
-derivative of the clipped points, 0 along a clipped element, as ``g0`` sees them), and ``b2 = max(|EMA(d)|^2 - c (v0 + v1), 0)``:
-``alpha = c v0 / (c (v0 + v1) + b2)``. Smooth loss: ``g1`` agrees with ``g0`` within their noise, ``alpha -> 1``;
+derivative of the clipped points, 0 along a clipped element, as ``g0`` sees them), and
+``b2 = max(|EMA(d)|^2 - c (v0 + v1), 0)``: ``alpha = c v0 / (c (v0 + v1) + b2)``. Smooth loss: ``g1`` agrees with ``g0`` within their noise, ``alpha -> 1``;
 derivatives that miss the jumps: the disagreement persists, ``b2`` grows and ``alpha -> 0``. Needs ``pairs >= 2``
 and the reverse pass.
 """
