@@ -64,27 +64,34 @@ def _perturb(y, eps, sigma, mask):
 
 
 @jax.jit
-def _estimates(losses, grads_theta, ys, eps, sigma, mask):
-    """``(g1, g0)``: first- and zeroth-order estimates of grad L_sigma in the y coordinates."""
+def _samples(losses, grads_theta, ys, eps, sigma, mask):
+    """``(g, z)``: the (2K, n) derivatives at the perturbed points in the y coordinates and the (K, n) pairs'
+    finite-difference estimates (a non-finite pair contributes 0)."""
     k = eps.shape[0]
-    g1 = jnp.mean(jax.vmap(_grad_in_box, in_axes=(0, 0, None))(grads_theta, ys, mask), 0)
-    g1 = jnp.where(jnp.isfinite(g1), g1, 0.0)
+    g = jax.vmap(_grad_in_box, in_axes=(0, 0, None))(grads_theta, ys, mask)
     diff = (losses[:k] - losses[k:]) / (2.0 * sigma)
-    diff = jnp.where(jnp.isfinite(diff), diff, 0.0)  # a non-finite pair contributes nothing
-    g0 = jnp.mean(diff[:, None] * eps, 0)
-    return g1, g0
+    return g, jnp.where(jnp.isfinite(diff), diff, 0.0)[:, None] * eps
 
 
 @jax.jit
-def _pair_stats(grads_theta, losses, ys, eps, sigma, mask):
+def _means(g, z):
+    """``(g1, g0)``: first- and zeroth-order estimates of grad L_sigma (a non-finite derivative element: 0)."""
+    g1 = jnp.mean(g, 0)
+    return jnp.where(jnp.isfinite(g1), g1, 0.0), jnp.mean(z, 0)
+
+
+def _estimates(losses, grads_theta, ys, eps, sigma, mask):
+    """``(g1, g0)``: first- and zeroth-order estimates of grad L_sigma in the y coordinates."""
+    return _means(*_samples(losses, grads_theta, ys, eps, sigma, mask))
+
+
+@jax.jit
+def _pair_stats(g, z, ys, mask):
     """``(d, v1, v0)``: the pairs' mean disagreement g1 - g0 and the variances of the two means (module docstring)."""
-    k = eps.shape[0]
-    g = jax.vmap(_grad_in_box, in_axes=(0, 0, None))(grads_theta, ys, mask)
+    k = z.shape[0]
     # the derivative of the clipped point y_i = clip(y +- sigma eps) along y: 0 where the box clipped it (what g0 sees)
     g = jnp.where(jnp.isfinite(g) & ~(mask & (jnp.abs(ys) >= 2.0)), g, 0.0)
     g1k = 0.5 * (g[:k] + g[k:])  # one first-order sample per pair (the antithetic points are not independent)
-    diff = (losses[:k] - losses[k:]) / (2.0 * sigma)
-    z = jnp.where(jnp.isfinite(diff), diff, 0.0)[:, None] * eps
     v1 = jnp.sum(jnp.var(g1k, 0, ddof=1)) / k  # variance of the mean of K samples, summed over coordinates
     v0 = jnp.sum(jnp.var(z, 0, ddof=1)) / k
     return jnp.mean(g1k, 0) - jnp.mean(z, 0), v1, v0
@@ -189,10 +196,11 @@ def smoothed(optimizer: Optional[optax.GradientTransformation] = None, pairs: in
             losses, terms = obj.population(thetas, st)
             grads = jnp.zeros_like(thetas)
         sj = jnp.asarray(s, y.dtype)
-        g1, g0 = _estimates(losses, grads, ys, eps, sj, m)
+        g_all, z_all = _samples(losses, grads, ys, eps, sj, m)
+        g1, g0 = _means(g_all, z_all)
         extra, new = {}, {}
         if auto:
-            d, v1, v0 = _pair_stats(grads, losses, ys, eps, sj, m)
+            d, v1, v0 = _pair_stats(g_all, z_all, ys, m)
             new["mem"], a, b2 = _auto_alpha(state["mem"], d, v1, v0, jnp.asarray(alpha_memory, y.dtype))
             extra = dict(fo_var=float(v1), zo_var=float(v0), fo_bias2=float(b2))
         else:
