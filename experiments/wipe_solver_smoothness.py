@@ -9,7 +9,7 @@ changes smoothly. The converged solve is a continuous function of the state (a s
 script measures the loss on ``--points`` points of ``theta_A + h d`` (``h`` in ``[-span, span]``, unconstrained
 units, ``d`` the unit direction of one element or towards the black-box answer) on one batch of envs, per
 ``--solvers`` entry ``iterations/ls_iterations``, and reports the roughness: the RMS of the second difference of
-the loss over the RMS of its first difference (0 for a line, ~2 for white noise), and the derivative of
+the loss over the RMS of its first difference (0 for a line, sqrt(3) for white noise), and the derivative of
 ``dynamics_grad="tree_constraints"`` at ``h = 0`` beside the central difference of the curve's least-squares
 quadratic fit.
 
@@ -29,7 +29,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 
 def roughness(y):
-    """RMS of the second difference over RMS of the first (0: a straight line; ~2 for white noise)."""
+    """RMS of the second difference over RMS of the first: 0 for a straight line, sqrt(3) for white noise
+    (independent values: the second difference has variance 6 s^2, the first 2 s^2)."""
     import numpy as np
 
     d1, d2 = np.diff(y), np.diff(y, 2)

@@ -39,3 +39,17 @@ def test_gain_slice_moves_and_names_the_differing_gain(tmp_path):
     np.testing.assert_allclose(move["C_with_A_value"], doc["loss_A"], rtol=1e-6)
     assert doc["loss_A"] != doc["loss_C"]  # the gain matters over 40 ms of tracking
     assert (tmp_path / "out" / "gain_slice.json").exists()
+
+
+def test_roughness_separates_a_line_a_staircase_and_noise():
+    """wipe_solver_smoothness.roughness against closed forms: 0 on a line, ~0 on a smooth curve, sqrt(3) on
+    independent noise, sqrt(2) on a staircase of isolated jumps (each jump one first and two second differences)."""
+    from wipe_solver_smoothness import roughness
+
+    h = np.linspace(-1, 1, 401)
+    assert roughness(3 * h + 1) < 1e-9
+    assert roughness(h ** 2) < 0.02
+    noise = np.random.default_rng(0).normal(size=20_000)
+    assert abs(roughness(noise) - np.sqrt(3)) < 0.03
+    stairs = np.repeat(np.arange(16.0), 25)  # 15 interior jumps
+    assert abs(roughness(stairs) - np.sqrt(2)) < 0.01
