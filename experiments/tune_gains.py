@@ -1,7 +1,7 @@
 """Where gradients win and where not: gradient-based tuning through MJX rollouts vs black-box search.
 
 Every method runs behind the one driver of ``impedax.tuning`` (:func:`impedax.tuning.run`: budget in
-env-steps, time limit, validation every iteration, per-iteration env-steps and wall-clock) on the same task,
+env-steps, time limit, validation every ``--val-every`` iterations, per-iteration env-steps and wall-clock) on the same task,
 parameterisation and horizon, and is scored on ONE common test set (``--test-envs`` randomized envs from a
 fixed seed, never used for training or selection); the answer of each method is its best on a validation
 batch (``--val-envs``, another fixed seed).
@@ -48,7 +48,10 @@ wall-clock (``at_grad_env_steps``, ``at_grad_wall``), both scored on the test se
 
 ``results.json``: ``tasks -> methods -> {final_loss (best validation loss), env_steps, wall_s,
 steps_to_target, wall_to_target, heldout: {loss (test set), n_envs}, test_loss, ...}``, the target being the
-best black-box validation loss; curves (validation loss vs env-steps and wall-clock) and
+best black-box validation loss; ``env_steps`` and ``steps_to_target`` count the method's own rollouts, the
+validations apart: ``val_env_steps`` (K candidates x ``--val-envs`` x T per validation: K = ``--learners``
+for ``many``, 1 otherwise) and ``steps_to_target_with_val`` (both; ``--val-every 0`` validates once, after
+the last iteration); curves (validation loss vs env-steps and wall-clock) and
 ``curves_<task>.png``, ``<task>/<method>_params.json`` (``impedax.tuning.load_policy``).
 
 Parts (one command each, GPU): see ``experiments/README_tuning.md``. CPU check of the pipeline::
@@ -91,6 +94,9 @@ def parse(argv=None):
     p.add_argument("--n-envs", type=int, default=256, help="envs per black-box evaluation (and per validation)")
     p.add_argument("--grad-envs", type=int, default=32, help="fresh envs per gradient step")
     p.add_argument("--val-envs", type=int, default=None, help="validation envs (default --n-envs)")
+    p.add_argument("--val-every", type=int, default=1,
+                   help="score each method's answers on the validation batch every N iterations and after the last "
+                        "(0: after the last only); these env-steps are reported apart (val_env_steps)")
     p.add_argument("--test-envs", type=int, default=1024, help="the common test set (multiple of --n-envs)")
     p.add_argument("--horizon", type=int, default=300, help="control steps T per rollout (1 kHz)")
     p.add_argument("--budget-env-steps", type=float, default=None,
@@ -104,6 +110,9 @@ def parse(argv=None):
     p.add_argument("--learners", type=int, default=8, help="K learners of 'many' / 'many_proj'")
     p.add_argument("--init-spread", type=float, default=0.0,
                    help="'many' / 'many_proj': learners 1..K-1 start at the start + this x N(0, 1) (unconstrained units)")
+    p.add_argument("--average", type=float, default=None,
+                   help="'many' / 'many_proj': answer with the EMA of each learner's iterates at this decay "
+                        "(methods.many(average=...)) instead of the last iterates")
     p.add_argument("--sigma", type=float, default=1.0, help="initial ES step [unconstrained units]")
     p.add_argument("--smooth-pairs", type=int, default=2, help="smoothed methods: K antithetic pairs per iteration")
     p.add_argument("--smooth-envs", type=int, default=None,
@@ -214,7 +223,7 @@ def make_method(label, a, n_iters, d):
         k = a.learners
         scales = np.geomspace(0.25, 4.0, k) if k > 1 else np.ones(1)
         return tuning.methods.many(k, optax.adam(sched), lr_scales=scales, init_spread=a.init_spread, name=label,
-                                   projected=name == "many_proj")
+                                   projected=name == "many_proj", average=a.average)
     if name == "cmaes":
         return None if d > 100 else tuning.blackbox.cmaes(a.popsize, sigma=a.sigma, box=3 * a.box)
     if name == "sep_cmaes":
@@ -329,13 +338,16 @@ def run_task(name, a, out: Path):
         prob = tuning.Problem(gobj if grad else obj, batch_size=bs, key=jax.random.PRNGKey(a.seed + 1))
         # validation at least every black-box generation's env-steps (es_proj's iterations are small: scoring each
         # on the validation batch would cost more than the iteration)
-        every = max(1, (P * a.n_envs * a.horizon) // meth.cost(prob)) if method_of(m) == "es_proj" else 1
+        every = a.val_every
+        if method_of(m) == "es_proj" and every == 1:
+            every = max(1, (P * a.n_envs * a.horizon) // meth.cost(prob))
         t0 = time.perf_counter()
         r = tuning.run(meth, prob, x0, budget_env_steps=budget, time_limit_s=a.method_time_s or None,
                        max_iters=a.bo_max_evals if m == "bo" else None, validation=val, val_pad=P, eval_every=every,
                        val_objective=obj, key=jax.random.PRNGKey(a.seed + 7), warmup=not a.no_warmup)
         runs[m] = r
-        results[m] = dict(final_loss=r.best_val, env_steps=r.env_steps, wall_s=r.wall_s, stopped=r.stopped,
+        results[m] = dict(final_loss=r.best_val, env_steps=r.env_steps, val_env_steps=r.val_env_steps,
+                          wall_s=r.wall_s, stopped=r.stopped,
                           iterations=len(r.history), compile_s=r.compile_s, eval_s=r.eval_s, warmup_s=r.warmup_s,
                           total_s=time.perf_counter() - t0)
         if method_of(m) in MANY:
@@ -369,10 +381,13 @@ def run_task(name, a, out: Path):
             results[m][tag]["test_loss"] = float(v)
     for m, r in runs.items():
         s, w = first_reach(r, target) if target is not None else (None, None)
-        results[m].update(steps_to_target=s, wall_to_target=w)
+        results[m].update(steps_to_target=s, wall_to_target=w,
+                          steps_to_target_with_val=None if s is None else s + r.val_env_steps_at(s))
     if gm and target is not None and results[gm]["steps_to_target"]:
-        s_bb = [results[m]["steps_to_target"] for m in bb if results[m]["steps_to_target"]]
-        results[gm]["steps_ratio_best_baseline"] = min(s_bb) / results[gm]["steps_to_target"] if s_bb else None
+        for key, name in (("steps_to_target", "steps_ratio_best_baseline"),
+                          ("steps_to_target_with_val", "steps_ratio_best_baseline_with_val")):
+            s_bb = [results[m][key] for m in bb if results[m][key]]
+            results[gm][name] = min(s_bb) / results[gm][key] if s_bb else None
     tdir = out / name
     tdir.mkdir(parents=True, exist_ok=True)
     pol_name = {"gains": None, "schedule": "schedule", "mlp": "mlp"}[a.params]
@@ -430,10 +445,15 @@ def plot_curves(title, curves, default_loss, path):
     plt.close(fig)
 
 
+def _diff(a, b):
+    return None if a is None or b is None else a - b
+
+
 def table(res) -> str:
     lines = ["| task | params | method | validation loss | test loss | env-steps | wall [s] | env-steps to target | "
-             "wall to target [s] | test loss at the gradient method's env-steps / wall |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "wall to target [s] | test loss at the gradient method's env-steps / wall | validation env-steps "
+             "(to target) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     f = lambda x, spec: "-" if x is None else format(x, spec)  # noqa: E731
     for t, r in res["tasks"].items():
         for m, v in r["methods"].items():
@@ -443,7 +463,8 @@ def table(res) -> str:
                 eq = f"{f(a_ and a_['test_loss'], '.4g')} / {f(b_ and b_['test_loss'], '.4g')}"
             lines.append(f"| {t} | {r['params']} | {m} | {f(v['final_loss'], '.4g')} | "
                          f"{f(v.get('test_loss'), '.4g')} | {v['env_steps']:.3g} | {v['wall_s']:.1f} | "
-                         f"{f(v.get('steps_to_target'), '.3g')} | {f(v.get('wall_to_target'), '.1f')} | {eq} |")
+                         f"{f(v.get('steps_to_target'), '.3g')} | {f(v.get('wall_to_target'), '.1f')} | {eq} | "
+                         f"{f(v.get('val_env_steps'), '.3g')} ({f(_diff(v.get('steps_to_target_with_val'), v.get('steps_to_target')), '.3g')}) |")
     return "\n".join(lines)
 
 

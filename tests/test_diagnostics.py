@@ -53,3 +53,19 @@ def test_roughness_separates_a_line_a_staircase_and_noise():
     assert abs(roughness(noise) - np.sqrt(3)) < 0.03
     stairs = np.repeat(np.arange(16.0), 25)  # 15 interior jumps
     assert abs(roughness(stairs) - np.sqrt(2)) < 0.01
+
+
+def test_contact_events_counts_lift_offs_after_first_contact():
+    """wipe_contact_events.contact_events on hand-made force records: steps before the first contact are not
+    'off contact', every contact -> zero transition is a lift-off, the first lift-off's step is reported."""
+    from wipe_contact_events import contact_events
+
+    f = np.array([[0, 0, 5, 5, 0, 0, 5, 0, 5, 5],   # touches at 2, lifts at 4 (2 steps) and 7 (1 step)
+                  [3, 3, 3, 3, 3, 3, 3, 3, 3, 3],   # always in contact
+                  [0, 0, 0, 0, 0, 0, 0, 0, 0, 0],   # never in contact
+                  [4, 0, 0, 0, 0, 0, 0, 0, 0, 0]],  # lifts at 1 and stays off (9 steps)
+                 float).T
+    lifts, off, first = contact_events(f)
+    assert lifts.tolist() == [2, 0, 0, 1]
+    assert off.tolist() == [3, 0, 0, 9]
+    assert first.tolist() == [4, -1, -1, 1]

@@ -578,3 +578,57 @@ def test_filter_env_passes_traced_filters_to_the_controller():
     np.testing.assert_allclose(b["tau"], a["tau"], rtol=1e-9, atol=1e-9)
     c = run(f_env, tuning.WithFilters(gains, fp.replace(pose=jnp.asarray(0.99))))
     assert np.max(np.abs(c["tau"] - a["tau"])) > 1e-3
+
+
+def test_driver_counts_the_validations_env_steps_apart():
+    """K candidates x the validation batch x its horizon per validation, in ``val_env_steps`` (not in
+    ``env_steps``); ``eval_every=0`` validates once, after the last iteration."""
+    obj = _NoisyQuadratic()
+    prob = tuning.Problem(obj, batch_size=8)
+    val = obj.env.reset(jax.random.PRNGKey(99), 256)
+    per = obj.env_steps(val, obj.n_steps)  # one candidate on the validation batch
+    m = tuning.methods.many(3, optax.adam(0.1))
+    res = tuning.run(m, prob, max_iters=30, validation=val, val_pad=5)  # padded copies are not counted
+    assert res.env_steps == 30 * 3 * 80 and res.val_env_steps == 30 * 3 * per
+    assert res.val_env_steps_at(res.history[9]["env_steps"]) == 10 * 3 * per and res.val_env_steps_at(0) == 0
+    res = tuning.run(m, prob, max_iters=30, validation=val, eval_every=7)
+    assert [h["iteration"] for h in res.history if "val" in h] == [0, 7, 14, 21, 28, 29]
+    assert res.val_env_steps == 6 * 3 * per
+    once = tuning.run(m, prob, budget_env_steps=30 * 3 * 80, validation=val, eval_every=0)
+    assert [h["iteration"] for h in once.history if "val" in h] == [29] and once.val_env_steps == 3 * per
+    assert once.best_val == min(once.final_val)
+    with pytest.raises(ValueError, match="eval_every"):
+        tuning.run(m, prob, max_iters=3, validation=val, eval_every=0, patience=2)
+
+
+def test_many_learners_averaged_iterates():
+    """``many(average=D)``: the descent is the same, the answers are bias-corrected EMAs of the iterates, and on
+    noisy gradients (8 fresh envs each) the average lies closer to the optimum than the last iterate."""
+    obj = _NoisyQuadratic()
+    prob = tuning.Problem(obj, batch_size=8)
+    val = obj.env.reset(jax.random.PRNGKey(99), 256)
+    x_opt = 1.0 + np.mean(np.asarray(val.shift), 0)
+    key = jax.random.PRNGKey(3)
+    plain = tuning.run(tuning.methods.many(4, optax.sgd(0.3)), prob, max_iters=60, key=key)
+    avg = tuning.run(tuning.methods.many(4, optax.sgd(0.3), average=0.9), prob, max_iters=60, key=key)
+    last = np.asarray(plain.final_x)
+    assert avg.history[-1]["loss"] == plain.history[-1]["loss"]  # the same descent
+    # the answers: the bias-corrected EMA of the iterates, by hand over two updates
+    m = tuning.methods.many(2, optax.sgd(0.3), average=0.9)
+    s0 = m.init(prob, jnp.zeros(3), jax.random.PRNGKey(0))
+    s1, _ = m.update(prob, s0, jax.random.PRNGKey(1))
+    s2, _ = m.update(prob, s1, jax.random.PRNGKey(2))
+    want = (0.9 * 0.1 * np.asarray(s1["x"]) + 0.1 * np.asarray(s2["x"])) / (0.1 * 0.9 + 0.1)
+    np.testing.assert_allclose(m.candidates(s2), want, rtol=1e-6)
+    err_last = np.linalg.norm(last - x_opt, axis=1).mean()
+    err_avg = np.linalg.norm(np.asarray(avg.final_x) - x_opt, axis=1).mean()
+    assert err_avg < 0.6 * err_last
+    # projected: the average stays in the box and the bias correction makes the first answer the first iterate
+    pm = tuning.methods.many(2, optax.adam(0.1), projected=True, average=0.99)
+    cobj = _CornerQuadratic()
+    cp = tuning.Problem(cobj, batch_size=2)
+    s0 = pm.init(cp, cobj.space.ravel(cobj.space.init()), jax.random.PRNGKey(0))
+    s1, _ = pm.update(cp, s0, jax.random.PRNGKey(1))
+    np.testing.assert_allclose(pm.candidates(s1), s1["x"], rtol=1e-6, atol=1e-9)
+    with pytest.raises(ValueError, match="average"):
+        tuning.methods.many(2, average=1.0)

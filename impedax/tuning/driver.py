@@ -45,12 +45,17 @@ class RunResult:
         losses.
       history: one dict per iteration: ``iteration``, ``loss`` (training batch), ``env_steps`` and ``wall_s``
         (cumulative), ``dt_s`` (this iteration), ``val`` (list of K validation losses, when evaluated),
-        ``best_val``, and the method's own ``info``.
+        ``best_val``, ``val_env_steps`` (cumulative env-steps of the validations so far: K candidates x the
+        validation batch x its horizon each time), and the method's own ``info``.
       snapshots: ``(env_steps, wall_s, x, val)`` whenever the best validation loss improved (the best-so-far
         answer at any budget: for comparisons at equal env-steps or equal wall-clock).
       stopped: "iterations", "budget", "time", "early_stop" or "non_finite".
       compile_s: compile time spent during the run [s]; eval_s: validation time [s]; warmup_s: the warm-up
         update's time, compile excluded [s] (0 without ``warmup``).
+
+    ``env_steps`` counts the method's own (training) rollouts; the validations are counted apart
+    (:attr:`val_env_steps`, :meth:`val_env_steps_at`): a method that scores K candidates every iteration
+    (:func:`impedax.tuning.methods.many`) spends K x the validation batch on them each time.
     """
 
     method: str
@@ -69,6 +74,21 @@ class RunResult:
     @property
     def env_steps(self) -> int:
         return self.history[-1]["env_steps"] if self.history else 0
+
+    @property
+    def val_env_steps(self) -> int:
+        """Env-steps of all validations of the run (not in :attr:`env_steps`)."""
+        return self.history[-1].get("val_env_steps", 0) if self.history else 0
+
+    def val_env_steps_at(self, env_steps: float) -> int:
+        """Validation env-steps spent until the training env-steps reached ``env_steps`` (that iteration's
+        validation included)."""
+        out = 0
+        for h in self.history:
+            if h["env_steps"] > env_steps:
+                break
+            out = h.get("val_env_steps", 0)
+        return out
 
     @property
     def wall_s(self) -> float:
@@ -93,6 +113,7 @@ class RunResult:
 
         out = dict(method=self.method, best_val=self.best_val, stopped=self.stopped, compile_s=self.compile_s,
                    eval_s=self.eval_s, warmup_s=self.warmup_s, env_steps=self.env_steps, wall_s=self.wall_s,
+                   val_env_steps=self.val_env_steps,
                    best_params=params_to_json(self.params), final_val=list(map(float, self.final_val)),
                    history=self.history)
         Path(path).parent.mkdir(parents=True, exist_ok=True)
@@ -129,7 +150,8 @@ def run(method: Method, problem: Problem, x0=None, *, budget_env_steps: Optional
       time_limit_s: stop once the method's wall-clock (compile and validation excluded) reaches this.
       max_iters: stop after this many iterations (default: unlimited; give a budget or a time limit).
       validation: a :class:`impedax.sim.SimState` (from ``env.reset``) on which the method's answers are
-        scored every ``eval_every`` iterations and after the last; it selects the returned answer and drives
+        scored every ``eval_every`` iterations and after the last (``eval_every=0``: after the last only,
+        the cheapest selection; not with ``patience``); it selects the returned answer and drives
         early stopping. ``None``: no validation (the last answer is returned).
       patience: stop after this many validations without a relative improvement of ``min_delta``.
       key: PRNG key of the run (method init and every update's draws).
@@ -143,6 +165,9 @@ def run(method: Method, problem: Problem, x0=None, *, budget_env_steps: Optional
     """
     if budget_env_steps is None and time_limit_s is None and max_iters is None:
         raise ValueError("give budget_env_steps, time_limit_s or max_iters")
+    if int(eval_every) < 0 or (int(eval_every) == 0 and patience is not None):
+        raise ValueError(f"eval_every must be >= 1, or 0 (after the last iteration only, without patience); "
+                         f"got {eval_every} with patience={patience}")
     obj, sp = problem.objective, problem.space
     vobj = obj if val_objective is None else val_objective
     key = jax.random.PRNGKey(0) if key is None else key
@@ -155,6 +180,7 @@ def run(method: Method, problem: Problem, x0=None, *, budget_env_steps: Optional
     best_val, best_x, since, stopped = math.inf, np.asarray(x0, float), 0, "iterations"
     final_val = np.full(1, np.nan)
     env_steps, wall, eval_s, compile0, vcompile0 = 0, 0.0, 0.0, _compile_total(obj), _compile_total(vobj)
+    val_steps = 0
     warmup_s = 0.0
     if warmup:
         wkey = jax.random.fold_in(key, 0x7FFFFFFF)  # not from the run's key stream: the run is unchanged
@@ -170,7 +196,7 @@ def run(method: Method, problem: Problem, x0=None, *, budget_env_steps: Optional
         bar = tqdm(desc=method.name, unit="it")
 
     def validate():
-        nonlocal eval_s
+        nonlocal eval_s, val_steps
         c0, t0 = _compile_total(vobj), time.perf_counter()
         cands = jnp.asarray(method.candidates(state), jnp.result_type(float))
         n = cands.shape[0]
@@ -178,6 +204,7 @@ def run(method: Method, problem: Problem, x0=None, *, budget_env_steps: Optional
             if val_pad > n else cands
         v = np.asarray(vobj.population(padded, validation)[0], float)[:n]
         eval_s += time.perf_counter() - t0 - (_compile_total(vobj) - c0)
+        val_steps += n * vobj.env_steps(validation, vobj.n_steps)  # padded copies are not counted
         return np.asarray(cands), v
 
     i = 0
@@ -197,7 +224,7 @@ def run(method: Method, problem: Problem, x0=None, *, budget_env_steps: Optional
                  info={k: v for k, v in info.items() if k not in ("loss", "env_steps")})
         last = (time_limit_s is not None and wall >= time_limit_s) or (max_iters is not None and i + 1 >= max_iters) \
             or (budget_env_steps is not None and env_steps + cost > budget_env_steps)
-        if validation is not None and (i % max(1, eval_every) == 0 or last):
+        if validation is not None and ((eval_every and i % int(eval_every) == 0) or last):
             cands, v = validate()
             final_val = v
             j = int(np.argmin(np.where(np.isfinite(v), v, np.inf)))
@@ -208,6 +235,7 @@ def run(method: Method, problem: Problem, x0=None, *, budget_env_steps: Optional
             else:
                 since += 1
             h.update(val=v.tolist(), best_val=best_val)
+        h["val_env_steps"] = val_steps
         hist.append(h)
         if bar is not None:
             bar.update(1)

@@ -154,7 +154,7 @@ def _apply(opt, g, opt_state, x):
 
 def many(k: int, optimizer: Optional[optax.GradientTransformation] = None, lr_scales: Optional[Sequence[float]] = None,
          init_spread: float = 0.0, clip_norm: Optional[float] = 1.0, batch_size: Optional[int] = None,
-         name: str = "many", projected: bool = False) -> Method:
+         name: str = "many", projected: bool = False, average: Optional[float] = None) -> Method:
     """K independent gradient learners in one compiled iteration (``vmap`` over learners).
 
     Learner i draws its own env batch (fresh envs; from ``problem.variants[i]`` when the problem has task
@@ -163,6 +163,12 @@ def many(k: int, optimizer: Optional[optax.GradientTransformation] = None, lr_sc
     (``x0`` plus ``init_spread`` x N(0, 1) for learners 1..K-1, from the init key: seeds) and by their
     env draws. One iteration costs K x B x T env-steps. :func:`impedax.tuning.driver.run` scores all K
     on the validation batch and returns the best. ``projected``: as :func:`gradient`'s, per learner.
+
+    ``average``: the learners' answers (:attr:`Method.candidates`) are exponential moving averages of their
+    iterates with this decay (bias-corrected: the mean of the iterates so far while few; in the box coordinates
+    when ``projected``, so an average stays inside the box) instead of the last iterates: with few envs per
+    gradient the iterates jitter around the minimum and their average lies closer to it (Polyak-Ruppert
+    averaging); the descent itself is unchanged.
     """
     k = int(k)
     if k < 1:
@@ -170,6 +176,8 @@ def many(k: int, optimizer: Optional[optax.GradientTransformation] = None, lr_sc
     scales = jnp.ones(k) if lr_scales is None else jnp.asarray(lr_scales, float)
     if scales.shape != (k,):
         raise ValueError(f"lr_scales needs {k} values, got {scales.shape}")
+    if average is not None and not 0.0 < float(average) < 1.0:
+        raise ValueError(f"average must be a decay in (0, 1) or None, got {average}")
     opt = _chain(optimizer, clip_norm)
 
     def one(g, s, x, scale):
@@ -184,9 +192,24 @@ def many(k: int, optimizer: Optional[optax.GradientTransformation] = None, lr_sc
         noise = jax.random.normal(key, (k,) + x0.shape, x0.dtype).at[0].set(0.0)
         xs = x0[None] + init_spread * noise
         if not projected:
-            return dict(x=xs, opt=jax.vmap(opt.init)(xs))
+            return _with_average(dict(x=xs, opt=jax.vmap(opt.init)(xs)), xs)
         zs = _to_box(xs, mask_of(problem))
-        return dict(x=_from_box(zs, mask_of(problem)), z=zs, opt=jax.vmap(opt.init)(zs))
+        return _with_average(dict(x=_from_box(zs, mask_of(problem)), z=zs, opt=jax.vmap(opt.init)(zs)), zs)
+
+    def _with_average(state, u):
+        if average is not None:  # EMA of the descent coordinates (z when projected), its weight for the bias
+            state.update(avg=jnp.zeros_like(u), avg_w=jnp.zeros((), u.dtype))
+        return state
+
+    def _averaged(old, new, problem):
+        if average is None:
+            return new
+        u = new["z"] if projected else new["x"]
+        new["avg"] = average * old["avg"] + (1.0 - average) * u
+        new["avg_w"] = average * old["avg_w"] + (1.0 - average)
+        m = new["avg"] / new["avg_w"]
+        new["avg_x"] = _from_box(m, mask_of(problem)) if projected else m
+        return new
 
     def update(problem, state, key):
         st = problem.draw_many(key, k, batch_size)
@@ -196,6 +219,7 @@ def many(k: int, optimizer: Optional[optax.GradientTransformation] = None, lr_sc
             new = dict(zip(("x", "z", "opt"), _projected_step(step, grads, state["opt"], state["z"], mask_of(problem), sc)))
         else:
             new = dict(zip(("x", "opt"), step(grads, state["opt"], state["x"], sc)))
+        new = _averaged(state, new, problem)
         losses = np.asarray(losses, float)
         best = float(np.nanmin(losses)) if np.any(np.isfinite(losses)) else float("nan")
         return new, dict(loss=best, losses=losses.tolist(),
@@ -203,4 +227,4 @@ def many(k: int, optimizer: Optional[optax.GradientTransformation] = None, lr_sc
                                       grad_norm=np.linalg.norm(np.asarray(grads), axis=-1).tolist())
 
     return Method(name, init, update, lambda p: k * p.gradient_env_steps(batch_size or p.batch_size),
-                  lambda s: s["x"])
+                  lambda s: s.get("avg_x", s["x"]))
