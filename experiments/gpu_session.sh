@@ -117,7 +117,7 @@ want tiiwa_track && part tiiwa_track ${TS:-330} tune_gains.py --tasks iiwa_track
 # 16 envs each (the same env-steps per iteration as one learner of 64), against CMA-ES
 # session 16 (CPU, results/cpu/siiwa_many16_eq*): 16 learners x 1 env from spread starts (3.0) tie CMA-ES's best
 # held-out loss with 35-57x fewer training env-steps, but their validation (16 candidates each iteration) cost more
-# than the training: session 17 validates once after the last iteration (--val-every 0, every method) and answers with
-# the learners' averaged iterates (--average 0.9); here 16 x 4 envs, the env-steps of one 64-env learner
-want tmany_iiwa && part tmany_iiwa ${TS:-330} tune_gains.py --tasks iiwa_track --params gains $X14 --grad-envs ${TM_E:-4} --grad-iters 45 --learners ${TM_L:-16} --init-spread ${TM_S:-3.0} --val-every ${TM_V:-0} --average ${TM_A:-0.9} --dynamics-grad tree --methods ${XP_M:-default,adam_proj,many_proj,cmaes}
-want tmany_track && part tmany_track ${TS:-330} tune_gains.py --tasks panda_track --params gains $X14 --grad-envs ${TM_E:-4} --grad-iters 45 --learners ${TM_L:-16} --init-spread ${TM_S:-3.0} --val-every ${TM_V:-0} --average ${TM_A:-0.9} --dynamics-grad tree --methods ${XP_M:-default,adam_proj,many_proj,cmaes}
+# than the training: session 17 validates once after the last iteration (--val-every 0, every method), the learners
+# answering with their last iterates (TM_A=0.9: their averages, which did worse on the CPU); here 16 x 4 envs, the env-steps of one 64-env learner
+want tmany_iiwa && part tmany_iiwa ${TS:-330} tune_gains.py --tasks iiwa_track --params gains $X14 --grad-envs ${TM_E:-4} --grad-iters 45 --learners ${TM_L:-16} --init-spread ${TM_S:-3.0} --val-every ${TM_V:-0} ${TM_A:+--average $TM_A} --dynamics-grad tree --methods ${XP_M:-default,adam_proj,many_proj,cmaes}
+want tmany_track && part tmany_track ${TS:-330} tune_gains.py --tasks panda_track --params gains $X14 --grad-envs ${TM_E:-4} --grad-iters 45 --learners ${TM_L:-16} --init-spread ${TM_S:-3.0} --val-every ${TM_V:-0} ${TM_A:+--average $TM_A} --dynamics-grad tree --methods ${XP_M:-default,adam_proj,many_proj,cmaes}
