@@ -69,3 +69,21 @@ def test_contact_events_counts_lift_offs_after_first_contact():
     assert lifts.tolist() == [2, 0, 0, 1]
     assert off.tolist() == [3, 0, 0, 9]
     assert first.tolist() == [4, -1, -1, 1]
+
+
+def test_validation_cost_counts_k_candidates_per_validation():
+    """validation_cost.costs on a hand-made results.json: K = --learners candidates per validation for
+    many_proj, 1 for CMA-ES, each val_envs x T env-steps; the answer is the first validation at the best."""
+    from validation_cost import costs
+
+    doc = dict(args=dict(val_envs=None, n_envs=10, horizon=5, learners=4), tasks=dict(t=dict(
+        target_loss=2.0,
+        curves=dict(many_proj=dict(env_steps=[100, 200, 300, 400], best_val=[5.0, 3.0, 1.5, 1.5]),
+                    cmaes=dict(env_steps=[1000, 2000, 3000], best_val=[4.0, 2.0, 2.0])))))
+    r = costs(doc)["t"]
+    m, c = r["many_proj"], r["cmaes"]
+    assert m["answer_env_steps"] == 300 and m["answer_val_env_steps"] == 3 * 4 * 50
+    assert m["total_val_env_steps"] == 4 * 4 * 50 and c["answer_val_env_steps"] == 2 * 50
+    assert m["target_env_steps"] == 300 and m["target_val_env_steps"] == 3 * 4 * 50
+    assert m["answer_ratio"] == 2000 / 300
+    assert m["answer_ratio_with_val"] == (2000 + 100) / (300 + 600)

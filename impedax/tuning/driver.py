@@ -204,7 +204,10 @@ def run(method: Method, problem: Problem, x0=None, *, budget_env_steps: Optional
             if val_pad > n else cands
         v = np.asarray(vobj.population(padded, validation)[0], float)[:n]
         eval_s += time.perf_counter() - t0 - (_compile_total(vobj) - c0)
-        val_steps += n * vobj.env_steps(validation, vobj.n_steps)  # padded copies are not counted
+        # B x T per candidate (padded copies not counted); an objective without a horizon runs no rollout
+        horizon = int(getattr(vobj, "n_steps", 0))
+        if horizon:
+            val_steps += n * int(np.shape(validation.time)[0]) * horizon
         return np.asarray(cands), v
 
     i = 0
