@@ -167,8 +167,9 @@ def many(k: int, optimizer: Optional[optax.GradientTransformation] = None, lr_sc
     ``average``: the learners' answers (:attr:`Method.candidates`) are exponential moving averages of their
     iterates with this decay (bias-corrected: the mean of the iterates so far while few; in the box coordinates
     when ``projected``, so an average stays inside the box) instead of the last iterates: with few envs per
-    gradient the iterates jitter around the minimum and their average lies closer to it (Polyak-Ruppert
-    averaging); the descent itself is unchanged.
+    gradient and a constant learning rate the iterates jitter around the minimum and their average lies closer
+    to it (Polyak-Ruppert averaging); the descent itself is unchanged. After a decaying schedule the last
+    iterates may be better (measured: experiments/README_tuning.md, session 17).
     """
     k = int(k)
     if k < 1:
