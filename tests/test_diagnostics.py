@@ -1,4 +1,5 @@
-"""experiments/gain_slice.py (why a gradient answer stopped short of a black-box one) on a synthetic run folder:
+"""The experiments' diagnostics and reporting helpers. experiments/gain_slice.py (why a gradient answer stopped
+short of a black-box one) on a synthetic run folder:
 two answers differing in one gain, scored on MuJoCo's C engine at toy size. The element scan must name and move
 the differing gain, and its end (A with C's value) is C itself: any index slip between names, the line and the
 scan shows as a mismatch."""
@@ -87,3 +88,27 @@ def test_validation_cost_counts_k_candidates_per_validation():
     assert m["target_env_steps"] == 300 and m["target_val_env_steps"] == 3 * 4 * 50
     assert m["answer_ratio"] == 2000 / 300
     assert m["answer_ratio_with_val"] == (2000 + 100) / (300 + 600)
+
+
+def test_tune_gains_validation_options_and_table():
+    """tune_gains.py: --val-every / --average reach the method and the driver, and the table shows the validation
+    env-steps (to the target in parentheses)."""
+    import tune_gains
+
+    a = tune_gains.parse(["--methods", "default,many_proj,cmaes", "--val-every", "0", "--average", "0.9",
+                          "--learners", "3", "--test-envs", "256", "--n-envs", "32"])
+    assert a.val_every == 0 and a.average == 0.9
+    import jax
+
+    from impedax import tuning
+
+    class _Problem:
+        space = tuning.Space(jnp.zeros(4), tuning.Free())
+
+    m = tune_gains.make_method("many_proj", a, 10, 4)
+    state = m.init(_Problem(), jnp.zeros(4), jax.random.PRNGKey(0))
+    assert m.name == "many_proj" and "avg" in state and state["x"].shape == (3, 4)
+    row = dict(final_loss=1.0, test_loss=1.1, env_steps=100, wall_s=1.0, val_env_steps=30, steps_to_target=80,
+               steps_to_target_with_val=110, wall_to_target=0.5)
+    tab = tune_gains.table(dict(tasks=dict(t=dict(params="gains", methods=dict(many_proj=row)))))
+    assert "validation env-steps" in tab.splitlines()[0] and tab.splitlines()[-1].endswith("| 30 (30) |")
