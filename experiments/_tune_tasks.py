@@ -46,11 +46,11 @@ def soften_contacts(env, solref_time=0.3, solimp_width=0.01, margin=0.0):
 _CACHE = {}
 
 
-def build_env(name, quick, soft=None, dynamics_grad="mjx"):
+def build_env(name, quick, soft=None, dynamics_grad="mjx", **solver):
     """(env, base gains Space, loss, description) of a set-up of the task registry
     (:func:`impedax.sim.tasks.get`: robot, task, randomization, start pose, gains space, loss) with the
     controller of :func:`controller`; ``soft``: kwargs of :func:`soften_contacts` (wiping robot only);
-    ``dynamics_grad``: :func:`impedax.tuning.make_env`'s."""
+    ``dynamics_grad`` and ``solver`` (``solver_iterations``, ``ls_iterations``): :func:`impedax.tuning.make_env`'s."""
     from impedax import tuning
     from impedax.sim import tasks
 
@@ -64,7 +64,7 @@ def build_env(name, quick, soft=None, dynamics_grad="mjx"):
     if soft:  # a fresh robot model: the softened contact must not leak into the nominal env
         robot = e.load_robot()
     env = tuning.make_env(robot, task=e.make_task(), controller=controller(robot, quick), dynamics_grad=dynamics_grad,
-                          **kw)
+                          **solver, **kw)
     if soft:
         soften_contacts(env, **soft)
     return env, e.gains_space(), e.loss(), e.description

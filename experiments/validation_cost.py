@@ -35,7 +35,8 @@ def costs(doc: dict) -> dict:
             j = int(np.argmin(best))  # the first validation at the final best
             row = dict(candidates_per_validation=k, validations=len(steps), answer_env_steps=float(steps[j]),
                        answer_val_env_steps=float((j + 1) * k * per), total_val_env_steps=float(len(steps) * k * per))
-            hit = np.flatnonzero(best <= t.get("target_loss", -np.inf)) if t.get("target_loss") is not None else []
+            target = t.get("target_loss")
+            hit = [] if target is None else np.flatnonzero(best <= target)
             if len(hit):
                 row.update(target_env_steps=float(steps[hit[0]]), target_val_env_steps=float((hit[0] + 1) * k * per))
             rows[m] = row

@@ -60,15 +60,12 @@ def main(argv=None):
     import jax.numpy as jnp
     import numpy as np
 
-    from _tune_tasks import controller
+    from _tune_tasks import build_env
     from impedax import tuning
     from impedax.sim import tasks
 
-    e = tasks.get("panda_wipe")
-    robot = e.load_robot()
-    kw = e.env_kwargs(robot)
-    space, loss = e.gains_space(), e.loss()
     run = Path(a.run) / "panda_wipe"
+    space = tasks.get("panda_wipe").gains_space()
     gA, gC = (tuning.load_gains(run / f"{m}_params.json") for m in (a.answer, a.towards))
     xA = np.asarray(space.ravel(space.unconstrain(gA)), float)
     xC = np.asarray(space.ravel(space.unconstrain(gC)), float)
@@ -80,8 +77,8 @@ def main(argv=None):
     out = dict(args=vars(a), h=hs.tolist(), rows=[])
     for spec in a.solvers.split(","):
         it, ls = (int(v) for v in spec.split("/"))
-        env = tuning.make_env(robot, task=e.make_task(), controller=controller(robot, False), solver_iterations=it,
-                              ls_iterations=ls, dynamics_grad="tree_constraints", **kw)
+        env, _, loss, _ = build_env("panda_wipe", False, dynamics_grad="tree_constraints", solver_iterations=it,
+                                    ls_iterations=ls)
         states = env.reset(jax.random.PRNGKey(a.seed), a.n_envs)
         obj = tuning.Objective(env, space, loss, a.horizon)
         t0 = time.perf_counter()
