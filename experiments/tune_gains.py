@@ -52,7 +52,10 @@ best black-box validation loss; ``env_steps`` and ``steps_to_target`` count the 
 validations apart: ``val_env_steps`` (K candidates x ``--val-envs`` x T per validation: K = ``--learners``
 for ``many``, 1 otherwise) and ``steps_to_target_with_val`` (both; ``--val-every 0`` validates once, after
 the last iteration); curves (validation loss vs env-steps and wall-clock) and
-``curves_<task>.png``, ``<task>/<method>_params.json`` (``impedax.tuning.load_policy``).
+``curves_<task>.png``, ``<task>/<method>_params.json`` (``impedax.tuning.load_policy``). ``--finalists N
+--final-envs M``: every method's N best validated answers are re-scored on M more envs (``final_stage``),
+``final_loss`` and the target are final-stage losses, ``steps_to_target`` is then the whole run's (the answer
+exists only at its end).
 
 Parts (one command each, GPU): see ``experiments/README_tuning.md``. CPU check of the pipeline::
 
@@ -97,6 +100,11 @@ def parse(argv=None):
     p.add_argument("--val-every", type=int, default=1,
                    help="score each method's answers on the validation batch every N iterations and after the last "
                         "(0: after the last only); these env-steps are reported apart (val_env_steps)")
+    p.add_argument("--finalists", type=int, default=0,
+                   help="two-stage selection for every method: its N best validated answers (over the whole run) are "
+                        "re-scored on --final-envs fresh envs and the best there is its answer (tuning.run(finalists=N)); "
+                        "counted in val_env_steps; the target is then the best black-box final-stage loss")
+    p.add_argument("--final-envs", type=int, default=0, help="envs of the final stage (multiple of --n-envs)")
     p.add_argument("--test-envs", type=int, default=1024, help="the common test set (multiple of --n-envs)")
     p.add_argument("--horizon", type=int, default=300, help="control steps T per rollout (1 kHz)")
     p.add_argument("--budget-env-steps", type=float, default=None,
@@ -172,6 +180,8 @@ def parse(argv=None):
     a.budget_env_steps = int(a.budget_env_steps)
     if a.test_envs % a.n_envs or a.val_envs != a.n_envs:
         p.error("--test-envs must be a multiple of --n-envs and --val-envs equal to it (one compiled program)")
+    if (a.finalists > 0) != (a.final_envs > 0) or a.final_envs % a.n_envs or a.finalists < 0:
+        p.error("--finalists N and --final-envs M go together (M a multiple of --n-envs)")
     a.tasks = [t for t in a.tasks.split(",") if t]
     a.methods = [m for m in a.methods.split(",") if m]
     bad = [t for t in a.tasks if t not in TASKS] + [m for m in a.methods if not _valid(m)]
@@ -303,6 +313,8 @@ def run_task(name, a, out: Path):
     d, P = space.size, a.popsize
     val = env.reset(jax.random.PRNGKey(20_000 + a.seed), a.val_envs)
     tests = [env.reset(jax.random.PRNGKey(10_000 + i), a.n_envs) for i in range(a.test_envs // a.n_envs)]
+    finals = [env.reset(jax.random.PRNGKey(30_000 + 100 * a.seed + i), a.n_envs)
+              for i in range(a.final_envs // a.n_envs)] or None
     x0 = np.asarray(space.ravel(space.init()), float)
     per_it = grad_obj.gradient_env_steps(a.grad_envs)
     G = a.grad_iters * per_it if a.grad_iters else a.budget_env_steps
@@ -311,7 +323,8 @@ def run_task(name, a, out: Path):
         print(f"  warning: black-box budget {BB:.3g} < 10x the gradient budget {G:.3g}", flush=True)
     print(f"[{name}/{a.params}] {desc}\n  {d} parameters, T={a.horizon}, grad {a.grad_envs} envs/step, black-box "
           f"P={P} x {a.n_envs} envs, budgets {G:.3g} (gradient) / {BB:.3g} (black-box) env-steps, "
-          f"test {a.test_envs} envs", flush=True)
+          f"test {a.test_envs} envs" + (f", final stage: {a.finalists} finalists x {a.final_envs} envs"
+                                        if a.finalists else ""), flush=True)
     t0 = time.perf_counter()
     obj.compile(val, ("population",), population=P)
     print(f"  compiled population (P={P}) in {time.perf_counter() - t0:.1f} s", flush=True)
@@ -344,7 +357,8 @@ def run_task(name, a, out: Path):
         t0 = time.perf_counter()
         r = tuning.run(meth, prob, x0, budget_env_steps=budget, time_limit_s=a.method_time_s or None,
                        max_iters=a.bo_max_evals if m == "bo" else None, validation=val, val_pad=P, eval_every=every,
-                       val_objective=obj, key=jax.random.PRNGKey(a.seed + 7), warmup=not a.no_warmup)
+                       val_objective=obj, key=jax.random.PRNGKey(a.seed + 7), warmup=not a.no_warmup,
+                       finalists=a.finalists, final_validation=finals)
         runs[m] = r
         results[m] = dict(final_loss=r.best_val, env_steps=r.env_steps, val_env_steps=r.val_env_steps,
                           wall_s=r.wall_s, stopped=r.stopped,
@@ -352,6 +366,8 @@ def run_task(name, a, out: Path):
                           total_s=time.perf_counter() - t0)
         if method_of(m) in MANY:
             results[m]["learner_val"] = list(map(float, r.final_val))
+        if r.final_stage is not None:
+            results[m]["final_stage"] = {k: v for k, v in r.final_stage.items() if k != "first_stage_best"}
         print(f"  {m:9s} val {r.best_val:.5g} after {r.env_steps:.3g} env-steps, {r.wall_s:.1f} s "
               f"({len(r.history)} it, {r.stopped}; compile {r.compile_s:.1f} s, warm-up {r.warmup_s:.1f} s)",
               flush=True)
@@ -380,7 +396,10 @@ def run_task(name, a, out: Path):
         else:
             results[m][tag]["test_loss"] = float(v)
     for m, r in runs.items():
-        s, w = first_reach(r, target) if target is not None else (None, None)
+        if finals and target is not None:  # the answer exists only after the final stage: all of the run counts
+            s, w = (r.env_steps, r.wall_s) if r.best_val <= target else (None, None)
+        else:
+            s, w = first_reach(r, target) if target is not None else (None, None)
         results[m].update(steps_to_target=s, wall_to_target=w,
                           steps_to_target_with_val=None if s is None else s + r.val_env_steps_at(s))
     if gm and target is not None and results[gm]["steps_to_target"]:

@@ -601,6 +601,42 @@ def test_driver_counts_the_validations_env_steps_apart():
         tuning.run(m, prob, max_iters=3, validation=val, eval_every=0, patience=2)
 
 
+def test_driver_finalists_rescored_on_a_larger_batch():
+    """``run(finalists=n, final_validation=...)``: the n best validated answers, re-scored on the final batches
+    (losses averaged by batch size, here against the closed form), the best there returned and its env-steps
+    counted."""
+    obj = _NoisyQuadratic()
+    prob = tuning.Problem(obj, batch_size=8)
+    val = obj.env.reset(jax.random.PRNGKey(95), 2)  # a noisy first stage: its best is not the best
+    finals = [obj.env.reset(jax.random.PRNGKey(7), 64), obj.env.reset(jax.random.PRNGKey(8), 192)]
+    m = tuning.methods.many(6, optax.sgd(0.05), init_spread=1.0)
+    res = tuning.run(m, prob, max_iters=3, validation=val, eval_every=0, finalists=3, final_validation=finals,
+                     key=jax.random.PRNGKey(1))
+    st = res.final_stage
+    order = np.argsort(res.final_val)[:3]
+    np.testing.assert_allclose(st["val1"], np.asarray(res.final_val)[order])
+    shifts = np.concatenate([np.asarray(b.shift) for b in finals])  # 256 envs: the weighted mean by hand
+    xs = np.asarray(res.final_x)[order]
+    want = [np.mean(np.sum((x - 1.0 - shifts) ** 2, -1)) for x in xs]
+    np.testing.assert_allclose(st["val2"], want, rtol=1e-10)
+    assert st["n"] == 3 and st["envs"] == 256 and st["chosen"] == int(np.argmin(want)) == 1
+    np.testing.assert_array_equal(res.x, xs[1])
+    assert np.isclose(res.best_val, min(want)) and res.snapshots[-1][3] == min(res.final_val)  # snapshots: stage 1
+    np.testing.assert_array_equal(st["first_stage_best"], xs[0])
+    per_val, per_final = obj.env_steps(val, obj.n_steps), obj.env_steps(finals[0], obj.n_steps) * 4
+    assert st["env_steps"] == 3 * per_final and res.val_env_steps == 6 * per_val + 3 * per_final
+    assert res.val_env_steps_at(res.env_steps) == res.val_env_steps
+    # distinct answers only: two learners that never move are one finalist, however often they are validated
+    still = tuning.run(tuning.methods.many(2, optax.sgd(0.1), lr_scales=[0.0, 0.0]), prob, max_iters=4,
+                       validation=val, finalists=3, final_validation=finals[0])
+    assert still.final_stage["n"] == 1 and still.val_env_steps == 4 * 2 * per_val + per_final // 4
+    for kw in (dict(finalists=2), dict(final_validation=val), dict(finalists=-1, final_validation=val)):
+        with pytest.raises(ValueError, match="finalists"):
+            tuning.run(m, prob, max_iters=1, validation=val, **kw)
+    with pytest.raises(ValueError, match="finalists"):
+        tuning.run(m, prob, max_iters=1, finalists=2, final_validation=val)
+
+
 def test_many_learners_averaged_iterates():
     """``many(average=D)``: the descent is the same, the answers are bias-corrected EMAs of the iterates, and on
     noisy gradients (8 fresh envs each) the average lies closer to the optimum than the last iterate."""

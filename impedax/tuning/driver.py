@@ -52,6 +52,10 @@ class RunResult:
       stopped: "iterations", "budget", "time", "early_stop" or "non_finite".
       compile_s: compile time spent during the run [s]; eval_s: validation time [s]; warmup_s: the warm-up
         update's time, compile excluded [s] (0 without ``warmup``).
+      final_stage: with ``run(finalists=n, final_validation=...)``: ``n`` (finalists scored), ``envs`` (their
+        batch), ``val1`` (their first-stage validation losses), ``val2`` (on the final batch), ``env_steps`` (its
+        cost, in :attr:`val_env_steps`), ``chosen`` (index of the answer) and ``first_stage_best`` (the answer
+        the first stage alone would have returned, flat); ``None`` without it.
 
     ``env_steps`` counts the method's own (training) rollouts; the validations are counted apart
     (:attr:`val_env_steps`, :meth:`val_env_steps_at`): a method that scores K candidates every iteration
@@ -70,6 +74,7 @@ class RunResult:
     compile_s: float
     eval_s: float
     warmup_s: float = 0.0
+    final_stage: Optional[dict] = None
 
     @property
     def env_steps(self) -> int:
@@ -114,6 +119,8 @@ class RunResult:
         out = dict(method=self.method, best_val=self.best_val, stopped=self.stopped, compile_s=self.compile_s,
                    eval_s=self.eval_s, warmup_s=self.warmup_s, env_steps=self.env_steps, wall_s=self.wall_s,
                    val_env_steps=self.val_env_steps,
+                   final_stage=None if self.final_stage is None else {
+                       k: (np.asarray(v).tolist() if k == "first_stage_best" else v) for k, v in self.final_stage.items()},
                    best_params=params_to_json(self.params), final_val=list(map(float, self.final_val)),
                    history=self.history)
         Path(path).parent.mkdir(parents=True, exist_ok=True)
@@ -139,7 +146,7 @@ def run(method: Method, problem: Problem, x0=None, *, budget_env_steps: Optional
         eval_every: int = 1, patience: Optional[int] = None, min_delta: float = 1e-3, key=None,
         progress: bool = False, callback: Optional[Callable[[dict], Any]] = None,
         out_dir: Optional[Union[str, Path]] = None, val_pad: int = 0, val_objective=None,
-        warmup: bool = False) -> RunResult:
+        warmup: bool = False, finalists: int = 0, final_validation=None) -> RunResult:
     """Run ``method`` on ``problem`` until a budget, a time limit, ``max_iters`` or early stopping.
 
     Args:
@@ -162,12 +169,25 @@ def run(method: Method, problem: Problem, x0=None, *, budget_env_steps: Optional
       warmup: before the timed iterations, one update with its own key whose result is discarded (methods
         that are not ``pure``: one draw of the training batch instead); its time is ``warmup_s``, its
         env-steps are not counted, the run that follows is the same as without it.
+      finalists, final_validation: a two-stage selection. The ``finalists`` distinct answers with the lowest
+        validation losses over the whole run (every candidate of every validation) are re-scored on
+        ``final_validation`` (a :class:`impedax.sim.SimState`, or a sequence of them whose losses are averaged
+        weighted by their batch sizes: e.g. larger than ``validation``), and the best there is the answer;
+        ``best_val`` is then its final-batch loss (comparable across methods given the same final batch). Its
+        env-steps (finalists x final envs x horizon) are added to :attr:`RunResult.val_env_steps` at the last
+        iteration, its time to ``eval_s``; :attr:`RunResult.final_stage` records it. Needs ``validation``.
     """
     if budget_env_steps is None and time_limit_s is None and max_iters is None:
         raise ValueError("give budget_env_steps, time_limit_s or max_iters")
     if int(eval_every) < 0 or (int(eval_every) == 0 and patience is not None):
         raise ValueError(f"eval_every must be >= 1, or 0 (after the last iteration only, without patience); "
                          f"got {eval_every} with patience={patience}")
+    if int(finalists) < 0 or (int(finalists) > 0) != (final_validation is not None) or \
+            (final_validation is not None and validation is None):
+        raise ValueError(f"finalists >= 1 needs final_validation and validation (and final_validation needs "
+                         f"finalists >= 1); got finalists={finalists}, final_validation "
+                         f"{'given' if final_validation is not None else 'None'}, validation "
+                         f"{'given' if validation is not None else 'None'}")
     obj, sp = problem.objective, problem.space
     vobj = obj if val_objective is None else val_objective
     key = jax.random.PRNGKey(0) if key is None else key
@@ -195,20 +215,33 @@ def run(method: Method, problem: Problem, x0=None, *, budget_env_steps: Optional
         from tqdm.auto import tqdm
         bar = tqdm(desc=method.name, unit="it")
 
-    def validate():
-        nonlocal eval_s, val_steps
+    horizon = int(getattr(vobj, "n_steps", 0))  # an objective without a horizon runs no rollout
+    pool: List[tuple] = []  # (val, x): the best ``finalists`` distinct answers validated so far
+
+    def score(cands, batch):
+        """Validation losses of the (n, d) candidates on ``batch`` and its env-steps (padding not counted)."""
+        nonlocal eval_s
         c0, t0 = _compile_total(vobj), time.perf_counter()
-        cands = jnp.asarray(method.candidates(state), jnp.result_type(float))
+        cands = jnp.asarray(cands, jnp.result_type(float))
         n = cands.shape[0]
         padded = jnp.concatenate([cands, jnp.broadcast_to(cands[-1:], (val_pad - n, cands.shape[1]))]) \
             if val_pad > n else cands
-        v = np.asarray(vobj.population(padded, validation)[0], float)[:n]
+        v = np.asarray(vobj.population(padded, batch)[0], float)[:n]
         eval_s += time.perf_counter() - t0 - (_compile_total(vobj) - c0)
-        # B x T per candidate (padded copies not counted); an objective without a horizon runs no rollout
-        horizon = int(getattr(vobj, "n_steps", 0))
-        if horizon:
-            val_steps += n * int(np.shape(validation.time)[0]) * horizon
-        return np.asarray(cands), v
+        return v, (n * int(np.shape(batch.time)[0]) * horizon if horizon else 0)
+
+    def validate():
+        nonlocal val_steps
+        cands = np.asarray(method.candidates(state))
+        v, steps = score(cands, validation)
+        val_steps += steps
+        if finalists:
+            for vj, xj in zip(v, cands):
+                if math.isfinite(vj) and not any(np.array_equal(xj, x) for _, x in pool):
+                    pool.append((float(vj), np.array(xj, float)))
+            pool.sort(key=lambda t: t[0])
+            del pool[int(finalists):]
+        return cands, v
 
     i = 0
     while max_iters is None or i < max_iters:
@@ -260,10 +293,27 @@ def run(method: Method, problem: Problem, x0=None, *, budget_env_steps: Optional
         best_x = final_x[0]
         best_val = math.nan
         snaps.append((env_steps, wall, best_x, best_val))
+    stage = None
+    if finalists and pool:
+        batches = list(final_validation) if isinstance(final_validation, (list, tuple)) and \
+            not hasattr(final_validation, "time") else [final_validation]  # a NamedTuple state is one batch
+        xs = np.stack([x for _, x in pool])
+        sizes = np.asarray([int(np.shape(b.time)[0]) for b in batches], float)
+        scored = [score(xs, b) for b in batches]
+        v2 = np.sum([v * w for (v, _), w in zip(scored, sizes)], 0) / sizes.sum()
+        steps2 = sum(st for _, st in scored)
+        val_steps += steps2
+        hist[-1]["val_env_steps"] = val_steps
+        j = int(np.argmin(np.where(np.isfinite(v2), v2, np.inf)))
+        stage = dict(n=len(pool), envs=int(sizes.sum()), val1=[v for v, _ in pool], val2=v2.tolist(),
+                     env_steps=int(steps2), chosen=j, first_stage_best=best_x)
+        if math.isfinite(v2[j]):
+            best_x, best_val = xs[j], float(v2[j])
     res = RunResult(method=method.name, x=best_x, params=sp.constrain(sp.unravel(jnp.asarray(best_x))),
                     best_val=best_val, final_x=final_x, final_val=final_val, history=hist, snapshots=snaps,
                     stopped=stopped, compile_s=_compile_total(obj) - compile0 + (
-                        0.0 if vobj is obj else _compile_total(vobj) - vcompile0), eval_s=eval_s, warmup_s=warmup_s)
+                        0.0 if vobj is obj else _compile_total(vobj) - vcompile0), eval_s=eval_s, warmup_s=warmup_s,
+                    final_stage=stage)
     if out_dir is not None:
         from impedax.tuning.io import save_gains
 
