@@ -55,6 +55,7 @@ def main(argv=None):
     import numpy as np
 
     from _tune_tasks import TASKS, build_env
+    from gain_slice import element_names
     from impedax import tuning
     from impedax.sim.policies import Gains
 
@@ -96,7 +97,7 @@ def main(argv=None):
         L = np.mean([np.asarray(fwd.population(jnp.asarray(pad), b)[0], float) for b in batches], 0)[:len(chunk)]
         for k in range(0, len(chunk), 2):
             fd[(j + k) // 2] = (L[k] - L[k + 1]) / (2 * a.h)
-    labels = space_labels(space, len(x0))
+    labels = element_names(space, gains)
     rows = []
     for n, i in enumerate(els):
         row = dict(element=i, name=labels[i], fd=float(fd[n]), **{f"ad_{k}": float(g[i]) for k, g in grads.items()})
@@ -118,20 +119,6 @@ def main(argv=None):
     Path(a.out).mkdir(parents=True, exist_ok=True)
     (Path(a.out) / "truncation_bias.json").write_text(json.dumps(out, indent=1))
     return out
-
-
-def space_labels(space, n):
-    """Names of the flat elements of a constant-gains space (``stiffness[3]``, ...), by the Gains fields' sizes."""
-    import jax
-    import numpy as np
-
-    leaves = jax.tree_util.tree_flatten_with_path(space.init())[0]
-    names = []
-    for path, leaf in leaves:
-        field = "".join(str(getattr(k, "name", getattr(k, "key", k))) for k in path)
-        size = int(np.size(leaf))
-        names += [f"{field}[{j}]" for j in range(size)] if size > 1 else [field]
-    return names if len(names) == n else [f"x[{i}]" for i in range(n)]
 
 
 if __name__ == "__main__":

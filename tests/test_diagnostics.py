@@ -112,3 +112,32 @@ def test_tune_gains_validation_options_and_table():
                steps_to_target_with_val=110, wall_to_target=0.5)
     tab = tune_gains.table(dict(tasks=dict(t=dict(params="gains", methods=dict(many_proj=row)))))
     assert "validation env-steps" in tab.splitlines()[0] and tab.splitlines()[-1].endswith("| 30 (30) |")
+
+
+def test_truncation_bias_matches_differences_and_separates_the_windows(tmp_path):
+    """experiments/truncation_bias.py at toy size in float64: the full-horizon reverse pass agrees with central
+    differences of the loss per element, and windows of 5 of 20 steps see a different (smaller) gradient."""
+    import jax
+    import truncation_bias
+
+    from impedax import tuning
+    from impedax.sim import tasks
+
+    sp = tasks.get("panda_track").gains_space()
+    g = sp.constrain(sp.init())
+    g = dataclasses.replace(g, stiffness=jnp.asarray(g.stiffness).at[4].set(120.0))  # off its bounds: a slope
+    tuning.save_gains(tmp_path / "a.json", g)
+    x64 = jax.config.jax_enable_x64
+    try:
+        doc = truncation_bias.main(["--task", "panda_track", "--answer", str(tmp_path / "a.json"), "--quick",
+                                    "--x64", "--h", "1e-4", "--dynamics-grad", "mjx", "--out", str(tmp_path / "out")])
+    finally:
+        jax.config.update("jax_enable_x64", x64)
+    rows = {r["name"]: r for r in doc["rows"]}
+    assert "stiffness[4]" in rows and len(rows) >= 3
+    assert doc["full_vs_fd"]["max_rel"] < 1e-4 and doc["full_vs_fd"]["cosine"] > 1 - 1e-8
+    for r in rows.values():
+        np.testing.assert_allclose(r["ad_full"], r["fd"], rtol=1e-3, atol=1e-6 * abs(doc["rows"][0]["fd"]) + 1e-12)
+    w = doc["windowed_vs_full"]["windows:5"]
+    assert w["cosine"] < 0.9999 or abs(w["norm_ratio"] - 1) > 1e-3
+    assert json.loads((tmp_path / "out" / "truncation_bias.json").read_text())["windows"] == [5]
