@@ -113,6 +113,11 @@ TG=${TG:-off/full/default/full,off/tree/default/full,off/full/default/windows:50
 want tgrad && part tgrad ${TG_S:-300} bench_gradients.py --horizons 300 --batches 256 --repeat 3 --variants $TG
 want tproj_track && part tproj_track ${TS:-330} tune_gains.py --tasks panda_track --params gains $X14 --grad-envs 64 --grad-iters ${XT_IT:-45} --dynamics-grad tree --methods ${XP_M:-default,adam_proj,cmaes,sep_cmaes}
 want tiiwa_track && part tiiwa_track ${TS:-330} tune_gains.py --tasks iiwa_track --params gains $X14 --grad-envs 64 --grad-iters ${XG_IT:-45} --dynamics-grad tree --methods ${XP_M:-default,adam_proj,cmaes,sep_cmaes}
+# session 18 (CPU, results/cpu/siiwa_single16_full_seed*): one projected learner differentiating the full horizon
+# beat CMA-ES on iiwa_track at 24x fewer env-steps (the windows had held it back): tfull_iiwa / tfull_track are
+# tiiwa_track / tproj_track with --truncate 0, validated once (every method), the first GPU check at 1 024 test envs
+want tfull_iiwa && part tfull_iiwa ${TS:-330} tune_gains.py --tasks iiwa_track --params gains $X14 --truncate 0 --grad-envs ${TF_E:-64} --grad-iters ${TF_IT:-45} --val-every ${TF_V:-0} --dynamics-grad tree --methods ${XP_M:-default,adam_proj,cmaes}
+want tfull_track && part tfull_track ${TS:-330} tune_gains.py --tasks panda_track --params gains $X14 --truncate 0 --grad-envs ${TF_E:-64} --grad-iters ${TF_IT:-45} --val-every ${TF_V:-0} --dynamics-grad tree --methods ${XP_M:-default,adam_proj,cmaes}
 # session 12: iiwa_track's projected Adam stalled on a plateau (gain_slice.py): K = 4 projected learners from spread starts,
 # 16 envs each (the same env-steps per iteration as one learner of 64), against CMA-ES
 # session 16 (CPU, results/cpu/siiwa_many16_eq*): 16 learners x 1 env from spread starts (3.0) tie CMA-ES's best
