@@ -7,7 +7,7 @@ respect to each of the space's unconstrained parameters from
 - the full-horizon reverse pass (``Objective(truncate=None)``),
 - the windowed ones the tuning runs use (``Objective(truncate=W, parallel=True)``, each ``--truncate`` W), which
   drop how a parameter acts beyond W control steps,
-- central differences of the same loss (forward rollouts only, step ``--h`` in unconstrained units),
+- central differences of the same loss (its values through the full program, step ``--h`` in unconstrained units),
 
 and the cosine and norm ratio of each windowed gradient against the full one. ``--x64`` runs every rollout in
 float64 (the comparison against finite differences then holds to a few digits); ``--dynamics-grad`` picks the
@@ -75,28 +75,23 @@ def main(argv=None):
 
     out = dict(task=a.task, answer=str(a.answer), n_envs=a.n_envs, batches=a.batches, horizon=a.horizon,
                h=a.h, x64=a.x64, dynamics_grad=a.dynamics_grad, windows=windows, device=str(jax.devices()[0]))
-    grads, times = {}, {}
+    grads, times, objs = {}, {}, {}
     for name, kw in [("full", {})] + [(f"windows:{w}", dict(truncate=w, parallel=True)) for w in windows]:
-        obj = tuning.Objective(env, space, loss, a.horizon, **kw)
+        objs[name] = obj = tuning.Objective(env, space, loss, a.horizon, **kw)
         t0 = time.perf_counter()
         gs = [np.asarray(space.ravel(obj.value_and_grad(theta, b)[1]), float) for b in batches]
         grads[name], times[name] = np.mean(gs, 0), time.perf_counter() - t0
         print(f"{name}: |g| {np.linalg.norm(grads[name]):.4g} ({times[name]:.0f} s with compile)", flush=True)
 
-    # central differences through the population program (forward only), the elements with a slope
+    def loss_at(x):  # the mean loss through the compiled full program (a forward-only one would compile again)
+        th = space.unravel(jnp.asarray(x, jnp.result_type(float)))
+        return float(np.mean([float(objs["full"].value_and_grad(th, b)[0][0]) for b in batches]))
+
+    # central differences of the same loss, the elements with a slope (the others sit on a bound)
     full = grads["full"]
     els = [i for i in range(len(x0)) if abs(full[i]) > a.min_grad]
-    fwd = tuning.Objective(env, space, loss, a.horizon)
-    X = np.concatenate([np.stack([x0 + a.h * np.eye(len(x0))[i], x0 - a.h * np.eye(len(x0))[i]]) for i in els]) \
-        if els else np.zeros((0, len(x0)))
-    P = 16
-    fd = np.zeros(len(els))
-    for j in range(0, len(X), P):
-        chunk = X[j:j + P]
-        pad = np.concatenate([chunk, np.repeat(chunk[-1:], P - len(chunk), 0)])
-        L = np.mean([np.asarray(fwd.population(jnp.asarray(pad), b)[0], float) for b in batches], 0)[:len(chunk)]
-        for k in range(0, len(chunk), 2):
-            fd[(j + k) // 2] = (L[k] - L[k + 1]) / (2 * a.h)
+    e = np.eye(len(x0))
+    fd = np.asarray([(loss_at(x0 + a.h * e[i]) - loss_at(x0 - a.h * e[i])) / (2 * a.h) for i in els])
     labels = element_names(space, gains)
     rows = []
     for n, i in enumerate(els):

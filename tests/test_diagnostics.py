@@ -115,8 +115,10 @@ def test_tune_gains_validation_options_and_table():
 
 
 def test_truncation_bias_matches_differences_and_separates_the_windows(tmp_path):
-    """experiments/truncation_bias.py at toy size in float64: the full-horizon reverse pass agrees with central
-    differences of the loss per element, and windows of 5 of 20 steps see a different (smaller) gradient."""
+    """experiments/truncation_bias.py at toy size in float64 with the tree's derivatives (the experiments'
+    setting): the full-horizon gradient agrees with central differences of the loss (MJX's values) to a few % of
+    its largest element (the tree's derivatives are of a model without MJX's implicit joint terms), and windows
+    of 5 of 20 steps see a much smaller gradient."""
     import jax
     import truncation_bias
 
@@ -130,14 +132,16 @@ def test_truncation_bias_matches_differences_and_separates_the_windows(tmp_path)
     x64 = jax.config.jax_enable_x64
     try:
         doc = truncation_bias.main(["--task", "panda_track", "--answer", str(tmp_path / "a.json"), "--quick",
-                                    "--x64", "--h", "1e-4", "--dynamics-grad", "mjx", "--out", str(tmp_path / "out")])
+                                    "--x64", "--h", "1e-4", "--out", str(tmp_path / "out")])
     finally:
         jax.config.update("jax_enable_x64", x64)
     rows = {r["name"]: r for r in doc["rows"]}
     assert "stiffness[4]" in rows and len(rows) >= 3
-    assert doc["full_vs_fd"]["max_rel"] < 1e-4 and doc["full_vs_fd"]["cosine"] > 1 - 1e-8
+    assert doc["full_vs_fd"]["max_rel"] < 0.05 and doc["full_vs_fd"]["cosine"] > 0.999
+    big = max(abs(r["fd"]) for r in rows.values())
     for r in rows.values():
-        np.testing.assert_allclose(r["ad_full"], r["fd"], rtol=1e-3, atol=1e-6 * abs(doc["rows"][0]["fd"]) + 1e-12)
+        assert abs(r["ad_full"] - r["fd"]) < 0.05 * big, r
+        assert np.sign(r["ad_full"]) == np.sign(r["fd"]) or abs(r["fd"]) < 0.01 * big, r
     w = doc["windowed_vs_full"]["windows:5"]
-    assert w["cosine"] < 0.9999 or abs(w["norm_ratio"] - 1) > 1e-3
+    assert w["norm_ratio"] < 0.2  # 5-step windows of a 20-step rollout: most of each gain's effect is cut
     assert json.loads((tmp_path / "out" / "truncation_bias.json").read_text())["windows"] == [5]
