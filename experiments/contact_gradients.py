@@ -1,6 +1,7 @@
 """How good are gradients through contact? The wipe task's reverse-mode gradient vs a smoothed estimate.
 
-For the 14 wiping gains (unconstrained parameters theta, at the hand-set start ``Gains.wiping()``), per
+For the 14 wiping gains (unconstrained parameters theta, at the hand-set start ``Gains.wiping()`` or at a tuned
+answer, ``--answer FILE``: a gains file of tune_gains.py or ``impedax tune``), per
 horizon H (a prefix of one rollout of T = max(H) steps) and truncation window W (``stop_gradient`` on the
 simulation state every W steps):
 
@@ -19,7 +20,8 @@ Variants (``--variants``): ``nominal`` (the model and loss that are scored), ``s
 ``dynamics_grad="tree_constraints"``: MJX's values, the derivatives of the tree's dynamics and of the
 constraint solve on its active set, :mod:`impedax.sim.constraint_grad`). The smoothed reference is always the
 nominal model with the nominal loss: a variant's gradient is useful when it points where the scored
-objective goes down.
+objective goes down. ``--dynamics-grad`` sets whose derivatives the other variants take (``mjx``: MJX's own;
+``tree_constraints``: as the ``tree`` variant, the setting of the tuning runs).
 
 Writes ``contact_gradients.json`` and ``contact_gradients.png`` (cosine vs horizon per window and variant).
 CPU check::
@@ -56,6 +58,9 @@ def parse(argv=None):
     p.add_argument("--chunk", type=int, default=32, help="perturbed candidates per forward program")
     p.add_argument("--sigma", type=float, default=0.1, help="smoothing scale [unconstrained units]")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--answer", default=None, help="gains file to measure at (default: the task's start gains)")
+    p.add_argument("--dynamics-grad", default="mjx", choices=("mjx", "tree_constraints"),
+                   help="whose derivatives the variants other than 'tree' take")
     p.add_argument("--out", default="out/contact_gradients")
     p.add_argument("--quick", action="store_true", help="CPU sizes")
     a = p.parse_args(argv)
@@ -122,7 +127,8 @@ def main(argv=None):
     env, space, _, _ = build_env("panda_wipe", quick)
     loss_nom = tuning.wiping_loss()
     state = env.reset(jax.random.PRNGKey(a.seed), a.n_envs)
-    x0 = jnp.asarray(space.ravel(space.init()))
+    x0 = jnp.asarray(space.ravel(space.unconstrain(tuning.load_gains(a.answer)) if a.answer else space.init()),
+                     jnp.float32)
     d = int(x0.size)
     res = dict(args={k: v for k, v in vars(a).items() if k != "variant_windows"},
                variant_windows=a.variant_windows, device=str(jax.devices()[0]), n_params=d, horizons=H, windows=a.windows,
@@ -158,19 +164,21 @@ def main(argv=None):
 
     for var in a.variants:
         soft = dict(solref_time=a.soft) if "soft" in var else None
-        venv = build_env("panda_wipe", quick, soft=soft)[0] if soft else env
-        if var == "tree":
-            venv = build_env("panda_wipe", quick, dynamics_grad="tree_constraints")[0]
+        dg = "tree_constraints" if var == "tree" else a.dynamics_grad
+        venv = env if not soft and dg == "mjx" else build_env("panda_wipe", quick, soft=soft, dynamics_grad=dg)[0]
+        venv.mjx_model  # put the model outside any trace (built lazily otherwise: a leaked tracer)
         vloss = tuning.wiping_loss(smooth="smooth" in var)
         res["variants"][var] = {}
         for w in a.variant_windows[var]:
             _, grads = _prefix_losses(venv, space, vloss, policies.impedance_policy, T, H, w, not quick)
+            fn = jax.jit(grads)
             t0 = time.perf_counter()
-            fn = jax.jit(grads).lower(x0, state).compile()
+            jax.block_until_ready(fn(x0, state))  # compile (programs closing over arrays: call, not .lower())
             comp = time.perf_counter() - t0
             t0 = time.perf_counter()
             g = np.asarray(fn(x0, state))
             run_s = time.perf_counter() - t0
+            comp -= run_s  # the first call also ran once
             row = {str(h): dict(cos=cos(g[j], g_s[j]), norm=float(np.linalg.norm(g[j])),
                                 finite=bool(np.all(np.isfinite(g[j])))) for j, h in enumerate(H)}
             res["variants"][var][str(w)] = dict(per_horizon=row, compile_s=comp, run_s=run_s)
