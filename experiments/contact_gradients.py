@@ -119,7 +119,7 @@ def main(argv=None):
     import jax
     import jax.numpy as jnp
 
-    from impedax import tuning
+    from impedax import codegen, tuning
     from impedax.sim import policies
 
     T, H = max(a.horizons), a.horizons
@@ -136,7 +136,7 @@ def main(argv=None):
 
     # smoothed reference on the nominal model and loss: forward rollouts of theta +- sigma e_i, chunked
     value, _ = _prefix_losses(env, space, loss_nom, policies.impedance_policy, T, H, None, False)
-    pop = jax.jit(jax.vmap(value, in_axes=(0, None)))
+    pop = codegen.jit(jax.vmap(value, in_axes=(0, None)))  # impedax's CPU code generator (impedax.codegen)
     eps = np.asarray(jax.random.normal(jax.random.PRNGKey(a.seed + 1), (a.pairs, d)))
     cands = np.concatenate([x0 + a.sigma * eps, x0 - a.sigma * eps])
     t0 = time.perf_counter()
@@ -171,7 +171,7 @@ def main(argv=None):
         res["variants"][var] = {}
         for w in a.variant_windows[var]:
             _, grads = _prefix_losses(venv, space, vloss, policies.impedance_policy, T, H, w, not quick)
-            fn = jax.jit(grads)
+            fn = codegen.jit(grads)
             t0 = time.perf_counter()
             jax.block_until_ready(fn(x0, state))  # compile (programs closing over arrays: call, not .lower())
             comp = time.perf_counter() - t0
