@@ -10,9 +10,9 @@ simulation state every W steps):
 - ``g_S(H)``: the gradient of the randomized-smoothing objective ``E_e L(theta + sigma e)``, e ~ N(0, I),
   estimated by antithetic central differences over ``--pairs`` perturbation pairs of the *nominal* model
   (forward rollouts only): ``sum_i (L(theta + sigma e_i) - L(theta - sigma e_i)) e_i / (2 N sigma)``;
-- cosine similarity ``cos(g_AD, g_S)``, and as the noise ceiling of the estimate the cosine between the
-  smoothed estimates of the two halves of the pairs (scaled up to the full estimate:
-  ``c_full = 2 c_half / (1 + c_half)``, the Spearman-Brown step for an average of two halves).
+- cosine similarity ``cos(g_AD, g_S)``, and as the noise ceiling of the estimate the cosine an exact smoothed
+  gradient would reach against it, from the cosine between the estimates of the two halves of the pairs
+  (:func:`noise_ceiling`: ``sqrt(2 c_half / (1 + c_half))``).
 
 Variants (``--variants``): ``nominal`` (the model and loss that are scored), ``soft`` (the tool pad's contact
 ``solref`` time constant ``--soft`` [s] in the differentiated model only), ``smooth`` (the force term on a
@@ -63,6 +63,9 @@ def parse(argv=None):
                    help="whose derivatives the variants other than 'tree' take")
     p.add_argument("--out", default="out/contact_gradients")
     p.add_argument("--quick", action="store_true", help="CPU sizes")
+    p.add_argument("--replot", action="store_true",
+                   help="no measurement: recompute the noise ceilings of --out's contact_gradients.json from its "
+                        "split-half cosines and redraw its plot")
     a = p.parse_args(argv)
     if a.quick:
         a.horizons, a.windows, a.variants, a.n_envs, a.pairs, a.chunk = "10,30", "0,10", "nominal", 1, 8, 16
@@ -108,13 +111,51 @@ def _prefix_losses(env, space, loss, policy, T, horizons, truncate, checkpoint):
     return value, grads
 
 
+def smoothed_gradient(l_plus, l_minus, eps, sigma):
+    """Antithetic estimate of the gradient of ``E_e L(theta + sigma e)``, e ~ N(0, I), from the losses
+    ``l_plus``/``l_minus`` (N, ...) at ``theta +- sigma eps_i`` (eps: (N, d)): ``(g, g_first_half, g_second_half)``,
+    each ``sum_i (l+_i - l-_i) eps_i / (2 n sigma)`` over its pairs, shape ``(..., d)``."""
+    diff = np.asarray(l_plus, float) - np.asarray(l_minus, float)
+    eps = np.asarray(eps, float)
+    half = len(eps) // 2
+
+    def est(dd, ee):
+        return np.einsum("n...,nd->...d", dd, ee) / (2 * len(ee) * sigma)
+
+    return est(diff, eps), est(diff[:half], eps[:half]), est(diff[half:], eps[half:])
+
+
+def noise_ceiling(c_half):
+    """The expected cosine between the whole estimate and the exact smoothed gradient, from the cosine ``c_half``
+    between the estimates of its two halves. With each half the gradient ``g`` plus independent noise of squared
+    norm ``s2``, ``c_half ~ |g|^2 / (|g|^2 + s2)`` and the whole (noise ``s2 / 2``) has cosine
+    ``sqrt(2 c / (1 + c))`` with ``g`` (the square root of the Spearman-Brown reliability); 0 for ``c_half <= 0``
+    (no signal seen). A derivative that points along the smoothed gradient reaches about this cosine."""
+    c = float(c_half)
+    return float(np.sqrt(2 * c / (1 + c))) if c > 0 else 0.0
+
+
 def cos(a, b):
     return float(a @ b / max(np.linalg.norm(a) * np.linalg.norm(b), 1e-300))
+
+
+def replot(out: Path):
+    """Recompute the noise ceilings of ``out/contact_gradients.json`` with :func:`noise_ceiling` (from the stored
+    split-half cosines) and redraw ``contact_gradients.png``."""
+    path = out / "contact_gradients.json"
+    res = json.loads(path.read_text())
+    for row in res["smoothed"].values():
+        row["ceiling"] = noise_ceiling(row["split_half_cos"])
+    path.write_text(json.dumps(res, indent=1, default=float))
+    plot(res, out / "contact_gradients.png")
+    return res
 
 
 def main(argv=None):
     a = parse(argv)
     out = Path(a.out)
+    if a.replot:
+        return replot(out)
     out.mkdir(parents=True, exist_ok=True)
     import jax
     import jax.numpy as jnp
@@ -148,15 +189,11 @@ def main(argv=None):
         print(f"  smoothed: {min(i + a.chunk, len(cands))}/{len(cands)} candidates, {time.perf_counter() - t0:.0f} s",
               flush=True)
     ls = np.concatenate(ls)[:len(cands)]  # (2N, len(H))
-    diff = ls[:a.pairs] - ls[a.pairs:]  # (N, len(H))
-    g_s = np.einsum("nh,nd->hd", diff, eps) / (2 * a.pairs * a.sigma)
-    half = a.pairs // 2
-    g_1 = np.einsum("nh,nd->hd", diff[:half], eps[:half]) / (2 * half * a.sigma)
-    g_2 = np.einsum("nh,nd->hd", diff[half:], eps[half:]) / (2 * (a.pairs - half) * a.sigma)
+    g_s, g_1, g_2 = smoothed_gradient(ls[:a.pairs], ls[a.pairs:], eps, a.sigma)
     for j, h in enumerate(H):
         c_half = cos(g_1[j], g_2[j])
         res["smoothed"][str(h)] = dict(norm=float(np.linalg.norm(g_s[j])), split_half_cos=c_half,
-                                       ceiling=2 * c_half / (1 + c_half) if c_half > -1 else None)
+                                       ceiling=noise_ceiling(c_half))
     res["smoothed_wall_s"] = time.perf_counter() - t0
     print(f"smoothed estimate ({2 * a.pairs} rollouts of {a.n_envs} envs x {T} steps): "
           f"{res['smoothed_wall_s']:.0f} s; ceilings " +

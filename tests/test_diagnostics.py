@@ -145,3 +145,42 @@ def test_truncation_bias_matches_differences_and_separates_the_windows(tmp_path)
     w = doc["windowed_vs_full"]["windows:5"]
     assert w["norm_ratio"] < 0.2  # 5-step windows of a 20-step rollout: most of each gain's effect is cut
     assert json.loads((tmp_path / "out" / "truncation_bias.json").read_text())["windows"] == [5]
+
+
+def test_contact_gradients_smoothed_estimate_and_its_ceiling_on_a_closed_form():
+    """experiments/contact_gradients.py's reference (the randomized-smoothing gradient from antithetic pairs) on
+    L(x) = g.x + x.A.x / 2 + c sin(w.x): the smoothed gradient is g + A theta + c w cos(w.theta)
+    exp(-sigma^2 |w|^2 / 2) in closed form; the estimate must match it in direction and size, and the split-half
+    noise ceiling must predict the estimate's cosine with it (on average over independent draws, at sizes where
+    the estimate is noisy)."""
+    import contact_gradients as cg
+
+    rng = np.random.default_rng(0)
+    d, sigma, c = 14, 0.3, 0.5
+    g, w, theta = rng.normal(size=d), rng.normal(size=d), rng.normal(size=d)
+    a = rng.normal(size=(d, d))
+    a = a @ a.T / d
+
+    def loss(x):
+        return x @ g + 0.5 * np.einsum("...i,ij,...j->...", x, a, x) + c * np.sin(x @ w)
+
+    def draw(n):
+        eps = rng.normal(size=(n, d))
+        return eps, cg.smoothed_gradient(loss(theta + sigma * eps), loss(theta - sigma * eps), eps, sigma)
+
+    exact = g + a @ theta + c * w * np.cos(w @ theta) * np.exp(-0.5 * sigma ** 2 * (w @ w))
+    eps, (est, _, _) = draw(4000)
+    assert cg.cos(est, exact) > 0.99
+    np.testing.assert_allclose(np.linalg.norm(est), np.linalg.norm(exact), rtol=0.03)
+    for n in (32, 128):  # Monte Carlo: 300 independent estimates of n pairs each (128: the experiments')
+        got, predicted = [], []
+        for _ in range(300):
+            _, (e, h1, h2) = draw(n)
+            got.append(cg.cos(e, exact))
+            predicted.append(cg.noise_ceiling(cg.cos(h1, h2)))
+        assert abs(np.mean(predicted) - np.mean(got)) < 0.03, (n, np.mean(predicted), np.mean(got))
+    # leading horizon axes are carried through: (N, H) losses -> (H, d)
+    lp, lm = np.stack([loss(theta + sigma * eps)] * 2, 1), np.stack([loss(theta - sigma * eps)] * 2, 1)
+    two = cg.smoothed_gradient(lp, lm, eps, sigma)[0]
+    assert two.shape == (2, d) and np.allclose(two[1], est)
+    assert cg.noise_ceiling(-0.2) == 0.0
