@@ -47,8 +47,8 @@ def _run_method(args, tuning, obj, opt, B, val, out):
 
 
 def _contact_without_windows(args, task) -> bool:
-    """Whether a run differentiates a contact task over its whole horizon (no ``--truncate``) where windows of 50
-    steps would fit twice: the case where the measured advice is to truncate."""
+    """Whether a run differentiates a contact task over its whole horizon (no ``--truncate``) of >= 100 steps:
+    the case where the measured advice is to truncate."""
     method = getattr(args, "method", "gradient")
     uses_derivatives = method in ("gradient", "many") or (method == "smoothed" and args.smooth_alpha != 0)
     return bool(getattr(task, "contacts", False)) and uses_derivatives and args.truncate is None and args.steps >= 100
@@ -103,9 +103,9 @@ def run_tune(args) -> int:
          f"{args.iterations} iterations of {args.optimizer}(lr={args.lr}), randomization {args.randomize}, "
          f"on {_device_line()}")
     if _contact_without_windows(args, task):
-        _say("note: in contact, truncation windows gave lower losses than the full horizon (the wipe, windows of 50 "
-             "of 300 steps: 2.9-3.5 % lower over three seeds; experiments/README_tuning.md, session 19): try "
-             "--truncate 50 --parallel")
+        _say("note: in contact, truncation windows gave lower losses than the full horizon (the wipe, windows of 25 "
+             "of 300 steps: 5.2-6.8 % lower over three seeds; experiments/README_tuning.md, session 19): try "
+             "--truncate 25 --parallel")
     states = env.reset(jax.random.PRNGKey(args.seed), B)
     if getattr(args, "method", "gradient") == "gradient":
         res = tuning.tune(obj, states, opt, n_iters=args.iterations, patience=args.patience, progress=args.progress,
