@@ -298,11 +298,11 @@ def test_tune_command_wiring(tmp_path, monkeypatch, capsys):
     assert seen["dynamics_grad"] == "tree_constraints" and seen["backend"] == "mjx"
     assert "truncation windows gave lower losses" not in capsys.readouterr().out  # 20 steps: nothing to cut
     # over a longer horizon without --truncate the measured advice for contact is printed; with windows it is not
-    assert cli.main(["tune", "--task", "wipe", "--envs", "1", "--steps", "100", "--iterations", "2", "--eval-envs", "1",
-                     "--eval-steps", "20", "--out", str(tmp_path / "w100")]) == 0
+    assert cli.main(["tune", "--task", "wipe", "--envs", "1", "--steps", "100", "--iterations", "2", "--eval-envs", "0",
+                     "--out", str(tmp_path / "w100")]) == 0
     assert "try --truncate 25 --parallel" in capsys.readouterr().out and seen["truncate"] is None
-    assert cli.main(["tune", "--task", "wipe", "--envs", "1", "--steps", "100", "--iterations", "2", "--eval-envs", "1",
-                     "--eval-steps", "20", "--truncate", "50", "--parallel", "--out", str(tmp_path / "w50")]) == 0
+    assert cli.main(["tune", "--task", "wipe", "--envs", "1", "--steps", "100", "--iterations", "2", "--eval-envs", "0",
+                     "--truncate", "50", "--parallel", "--out", str(tmp_path / "w50")]) == 0
     assert "try --truncate" not in capsys.readouterr().out and seen["truncate"] == 50
 
     # --method smoothed runs tuning.smoothing.smoothed through the driver (here replaced: its tests are test_smoothing's)
