@@ -18,7 +18,9 @@ Variants (``--variants``): ``nominal`` (the model and loss that are scored), ``s
 ``solref`` time constant ``--soft`` [s] in the differentiated model only), ``smooth`` (the force term on a
 20 ms low-passed force, ``force_smooth``), ``soft_smooth`` (both), ``tree`` (the nominal model and loss with
 ``dynamics_grad="tree_constraints"``: MJX's values, the derivatives of the tree's dynamics and of the
-constraint solve on its active set, :mod:`impedax.sim.constraint_grad`). The smoothed reference is always the
+constraint solve on its active set, :mod:`impedax.sim.constraint_grad`), ``tree_cut`` (``tree`` with the
+gradient history of an env cut after each step in which its contact was made or lost:
+``rollout(cut_at_contact=True)``). The smoothed reference is always the
 nominal model with the nominal loss: a variant's gradient is useful when it points where the scored
 objective goes down. ``--dynamics-grad`` sets whose derivatives the other variants take (``mjx``: MJX's own;
 ``tree_constraints``: as the ``tree`` variant, the setting of the tuning runs).
@@ -43,7 +45,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _tune_tasks import build_env  # noqa: E402
 
 
-VARIANTS = ("nominal", "soft", "smooth", "soft_smooth", "tree")
+VARIANTS = ("nominal", "soft", "smooth", "soft_smooth", "tree", "tree_cut")
 
 
 def parse(argv=None):
@@ -61,6 +63,9 @@ def parse(argv=None):
     p.add_argument("--answer", default=None, help="gains file to measure at (default: the task's start gains)")
     p.add_argument("--dynamics-grad", default="mjx", choices=("mjx", "tree_constraints"),
                    help="whose derivatives the variants other than 'tree' take")
+    p.add_argument("--force-weight", type=float, default=1.0,
+                   help="weight of the force term in every loss here (0: the motion terms only, to see which "
+                        "terms the derivatives miss)")
     p.add_argument("--out", default="out/contact_gradients")
     p.add_argument("--quick", action="store_true", help="CPU sizes")
     p.add_argument("--replot", action="store_true",
@@ -81,7 +86,7 @@ def parse(argv=None):
     return a
 
 
-def _prefix_losses(env, space, loss, policy, T, horizons, truncate, checkpoint):
+def _prefix_losses(env, space, loss, policy, T, horizons, truncate, checkpoint, cut_at_contact=False):
     """``f(vec, state) -> (len(H),)`` losses of the first H steps of one T-step rollout, and its AD version
     ``g(vec, state) -> (len(H), d)`` (one forward, the backward pass vmapped over the H cotangents)."""
     import jax
@@ -93,7 +98,7 @@ def _prefix_losses(env, space, loss, policy, T, horizons, truncate, checkpoint):
     def traj_of(vec, state):
         params = space.constrain(space.unravel(vec))
         _, traj, _ = rollout(env, state, policy, params, T, record=loss.records, metrics=False,
-                             truncate=truncate or None, checkpoint=checkpoint, jit=False)
+                             truncate=truncate or None, checkpoint=checkpoint, jit=False, cut_at_contact=cut_at_contact)
         return traj
 
     def losses_of(traj, state):
@@ -166,7 +171,7 @@ def main(argv=None):
     T, H = max(a.horizons), a.horizons
     quick = a.quick
     env, space, _, _ = build_env("panda_wipe", quick)
-    loss_nom = tuning.wiping_loss()
+    loss_nom = tuning.wiping_loss(force_w=a.force_weight)
     state = env.reset(jax.random.PRNGKey(a.seed), a.n_envs)
     x0 = jnp.asarray(space.ravel(space.unconstrain(tuning.load_gains(a.answer)) if a.answer else space.init()),
                      jnp.float32)
@@ -201,13 +206,14 @@ def main(argv=None):
 
     for var in a.variants:
         soft = dict(solref_time=a.soft) if "soft" in var else None
-        dg = "tree_constraints" if var == "tree" else a.dynamics_grad
+        dg = "tree_constraints" if var.startswith("tree") else a.dynamics_grad
         venv = env if not soft and dg == "mjx" else build_env("panda_wipe", quick, soft=soft, dynamics_grad=dg)[0]
         venv.mjx_model  # put the model outside any trace (built lazily otherwise: a leaked tracer)
-        vloss = tuning.wiping_loss(smooth="smooth" in var)
+        vloss = tuning.wiping_loss(force_w=a.force_weight, smooth="smooth" in var)
         res["variants"][var] = {}
         for w in a.variant_windows[var]:
-            _, grads = _prefix_losses(venv, space, vloss, policies.impedance_policy, T, H, w, not quick)
+            _, grads = _prefix_losses(venv, space, vloss, policies.impedance_policy, T, H, w, not quick,
+                                      cut_at_contact=var == "tree_cut")
             fn = codegen.jit(grads)
             t0 = time.perf_counter()
             jax.block_until_ready(fn(x0, state))  # compile (programs closing over arrays: call, not .lower())

@@ -152,6 +152,9 @@ def parse(argv=None):
                         "constraint_grad; contact tasks)")
     p.add_argument("--soft-contact", type=float, default=0.0,
                    help="wipe: solref time constant [s] of the pad in the differentiated model only (0: off)")
+    p.add_argument("--cut-at-contact", action="store_true",
+                   help="the gradient methods cut an env's gradient history after each step in which its contact "
+                        "was made or lost (tuning.Objective(cut_at_contact=True); not with --parallel)")
     p.add_argument("--smooth-force", action="store_true",
                    help="wipe: the gradient methods differentiate the low-passed force loss (force_smooth)")
     p.add_argument("--no-warmup", action="store_true",
@@ -189,6 +192,8 @@ def parse(argv=None):
         p.error(f"unknown tasks/methods {bad}; tasks {TASKS}, methods {METHODS}")
     if any(method_of(m) in SOFT for m in a.methods) and not (a.soft_contact or a.smooth_force):
         p.error("adam_soft / adam_proj_soft need --soft-contact and/or --smooth-force")
+    if a.cut_at_contact and a.parallel:
+        p.error("--cut-at-contact runs one rollout per gradient: not with --parallel")
     if a.grad_iters is not None and a.grad_iters < 1:
         p.error("--grad-iters must be >= 1")
     if a.smooth_pairs < 1 or not a.smooth_sigma > 0 or not 0.0 <= a.smooth_alpha <= 1.0:
@@ -303,7 +308,10 @@ def run_task(name, a, out: Path):
         senv = build_env(name, a.quick, soft=dict(solref_time=a.soft_contact))[0] if a.soft_contact else env
         gloss = tuning.wiping_loss(smooth=True) if a.smooth_force else loss
         grad_obj = tuning.Objective(senv, space, gloss, a.horizon, policy=policy, truncate=a.truncate or None,
-                                    checkpoint=ck, parallel=par)
+                                    checkpoint=ck, parallel=par, cut_at_contact=a.cut_at_contact)
+    elif a.cut_at_contact:
+        grad_obj = tuning.Objective(env, space, loss, a.horizon, policy=policy, truncate=a.truncate or None,
+                                    checkpoint=ck, cut_at_contact=True)
     if a.solver_grad != "full":  # the forward values are unchanged: only the gradient programs differ
         for o in {id(obj): obj, id(grad_obj): grad_obj}.values():
             o.env.engine.solver_grad = a.solver_grad
@@ -427,7 +435,7 @@ def run_task(name, a, out: Path):
     return dict(description=desc, params=a.params, init=a.init, remat=ck, solver_grad=a.solver_grad,
                 dynamics_grad=a.dynamics_grad, truncate=a.truncate,
                 parallel_windows=par, soft_contact=a.soft_contact,
-                smooth_force=a.smooth_force, n_params=d, horizon=a.horizon, grad_envs=a.grad_envs,
+                smooth_force=a.smooth_force, cut_at_contact=a.cut_at_contact, n_params=d, horizon=a.horizon, grad_envs=a.grad_envs,
                 n_envs=a.n_envs, test_envs=a.test_envs, budget_env_steps=G, bb_budget_env_steps=BB,
                 grad_iters=int(n_iters),
                 popsize=P, compile_s={k: float(v) for k, v in {**obj.compile_s, **(

@@ -6,7 +6,9 @@ toy env whose step is a damped spring tracking a moving reference (no MJX compil
 check the trajectory against the sequential rollout, the gradient against the sequential truncated one
 and against an independent NumPy reference (each window simulated from its start state, central finite
 differences), a loss that couples steps across window edges, per-env parameters and the tuning objective's
-accounting. The MJX version of the same equalities is ``experiments/bench_gradients.py --variants
+accounting; and the cut at contact events (``rollout(cut_at_contact=True)``: each env's gradient history cut after a
+step in which its contact changed) against a NumPy reference that restarts each env from its nominal state there.
+The MJX version of the same equalities is ``experiments/bench_gradients.py --variants
 .../windows:W`` (it reports the gradient's agreement with the sequential truncated one).
 """
 
@@ -34,6 +36,7 @@ class _ToyEngine:
     loop = MJXBackend.loop
     checkpoint = MJXBackend.checkpoint
     truncate = MJXBackend.truncate
+    cut_envs = MJXBackend.cut_envs
     jit = MJXBackend.jit
 
 
@@ -153,6 +156,69 @@ def test_gradient_matches_independent_numpy_truncated_reference(toy):
     g = jax.grad(lambda q: _loss(rollout_windows(env, st, _policy, q, T, W, record=REC, jit=False)[1]))(p)
     ref = _numpy_truncated_gradient(np.asarray(st.physics["x"]), 40.0, 3.0, T, W)
     np.testing.assert_allclose(g, ref, rtol=1e-6)
+
+
+class _ToyContactEnv(_ToyEnv):
+    """The toy with a "contact": the normal force is ``x[0] - WALL`` where positive (a spring wall), so that
+    contact is made and lost along the rollout, at other steps in each env."""
+
+    WALL = 0.3
+
+    def step(self, st, params, policy, jit=False):
+        new, out = super().step(st, params, policy, jit)
+        f = jnp.maximum(new.physics["x"][:, :1] - self.WALL, 0.0)
+        return dataclasses.replace(new, contact_force=f), dict(out, contact_force=f)
+
+
+def _numpy_cut_gradient(x0, k, d, T, h=1e-6):
+    """Independent reference: the nominal trajectory marks each env's event steps (its contact force zero on one
+    side of the step and positive on the other) and the state after them; the cut loss simulates with the
+    perturbed gains and puts each env back on its nominal state after each of its events; its gradient by
+    central differences."""
+    def sim(kk, dd, nominal=None):
+        x, v, t, f = x0.copy(), np.zeros_like(x0), 0.0, np.zeros(x0.shape[0])
+        es, us, states = [], [], []
+        for i in range(T):
+            r = np.stack([np.sin(3.0 * t), np.cos(2.0 * t)], -1)
+            u = kk * (r - x) - dd * v
+            v = v + DT * u
+            x = x + DT * v
+            t = t + DT
+            es.append(x - np.stack([np.sin(3.0 * t), np.cos(2.0 * t)], -1))
+            us.append(u)
+            f_new = np.maximum(x[:, 0] - _ToyContactEnv.WALL, 0.0)
+            if nominal is not None:
+                ev, xn, vn = nominal[i]
+                x, v = np.where(ev[:, None], xn, x), np.where(ev[:, None], vn, v)
+            states.append(((f > 0) != (f_new > 0), x.copy(), v.copy()))
+            f = f_new
+        e, u = np.stack(es), np.stack(us)
+        return np.mean(e ** 2) + 0.01 * np.mean(np.diff(u, axis=0) ** 2), states
+
+    _, nominal = sim(k, d)
+    n_events = sum(int(ev.sum()) for ev, _, _ in nominal)
+
+    def cut(kk, dd):
+        return sim(kk, dd, nominal)[0]
+
+    g = np.array([(cut(k + h, d) - cut(k - h, d)) / (2 * h), (cut(k, d + h) - cut(k, d - h)) / (2 * h)])
+    return g, n_events
+
+
+def test_cut_at_contact_matches_independent_numpy_reference():
+    env = _ToyContactEnv()
+    st = env.reset(jax.random.PRNGKey(3), 4)
+    p, T = jnp.asarray([40.0, 3.0]), 60
+
+    def loss(q, cut):
+        return _loss(rollout(env, st, _policy, q, T, record=REC, metrics=False, jit=False, cut_at_contact=cut)[1])
+
+    g_cut, g_full = jax.grad(loss)(p, True), jax.grad(loss)(p, False)
+    ref, n_events = _numpy_cut_gradient(np.asarray(st.physics["x"]), 40.0, 3.0, T)
+    assert n_events >= 4  # contact made and lost along the rollout (else the test would see no cut)
+    np.testing.assert_allclose(g_cut, ref, rtol=1e-6)
+    np.testing.assert_allclose(loss(p, True), loss(p, False), rtol=1e-14)  # the values are unchanged
+    assert np.max(np.abs(np.asarray(g_cut - g_full))) > 1e-2 * np.max(np.abs(np.asarray(g_full)))
 
 
 def test_per_env_parameters_and_final_state(toy):

@@ -178,6 +178,9 @@ class Backend(Protocol):
     def truncate(self, state, k, every: Optional[int]):
         """Truncated BPTT: ``state`` with its gradient history cut when ``k % every == 0``."""
 
+    def cut_envs(self, state, mask):
+        """``state`` with the gradient history of the envs where ``mask`` (B,) is True cut (values unchanged)."""
+
     def place(self, state):
         """``state`` placed where this backend computes (MJX: committed to the default device)."""
 

@@ -474,3 +474,6 @@ class CBackend:
 
     def truncate(self, state, k, every: Optional[int]):
         return state
+
+    def cut_envs(self, state, mask):
+        return state

@@ -262,3 +262,13 @@ class MJXBackend:
         if not every:
             return state
         return jax.lax.cond(k % every == 0, jax.lax.stop_gradient, lambda c: c, state)
+
+    def cut_envs(self, state, mask):
+        b = mask.shape[0]
+
+        def cut(x):
+            if not hasattr(x, "shape") or x.ndim == 0 or x.shape[0] != b or not jnp.issubdtype(x.dtype, jnp.inexact):
+                return x  # shared or integer leaves carry no per-env gradient
+            return jnp.where(mask.reshape((b,) + (1,) * (x.ndim - 1)), jax.lax.stop_gradient(x), x)
+
+        return jax.tree_util.tree_map(cut, state)

@@ -42,7 +42,7 @@ def _check(record, n_steps):
 
 
 def _run(env: Env, policy, record: tuple, n_steps: int, truncate: Optional[int], checkpoint: bool,
-         with_metrics: bool, progress: Optional[str], state: SimState, params, acc):
+         with_metrics: bool, progress: Optional[str], state: SimState, params, acc, cut_at_contact: bool = False):
     """The rollout loop: ``(final_state, trajectories, metrics accumulator or None)``."""
     engine = env.engine
     tau_max, home = jnp.asarray(env._tau_max), jnp.asarray(env.home.position)
@@ -61,7 +61,10 @@ def _run(env: Env, policy, record: tuple, n_steps: int, truncate: Optional[int],
 
     def body(carry, k):
         st, acc_ = carry
-        return one((engine.truncate(st, k, truncate), acc_))
+        (new, acc_), out = one((engine.truncate(st, k, truncate), acc_))
+        if cut_at_contact and engine.traceable:
+            new = engine.cut_envs(new, contact_changed(st.contact_force, new.contact_force))
+        return (new, acc_), out
 
     if with_metrics and acc is None:
         acc = M.init(state.time.shape[0], state.time.dtype)
@@ -77,10 +80,18 @@ def _run(env: Env, policy, record: tuple, n_steps: int, truncate: Optional[int],
     return state, traj, acc
 
 
-def _rollout_fn(env: Env, policy, record, n_steps, truncate, checkpoint, metrics, progress, jit):
+def contact_changed(before, after):
+    """(B,) whether an env's contact was made or lost in a control step: some arm's normal contact force
+    [N] ``before`` (B, A) and ``after`` it is zero on one side and positive on the other."""
+    return jnp.any((before > 0) != (after > 0), axis=-1)
+
+
+def _rollout_fn(env: Env, policy, record, n_steps, truncate, checkpoint, metrics, progress, jit,
+                cut_at_contact=False):
     """The backend-compiled rollout ``(state, params, acc) -> (state, traj, acc)`` (cached per setting)."""
-    key = ("rollout", policy, record, n_steps, truncate, checkpoint, metrics)
-    fn = functools.partial(_run, env, policy, record, n_steps, truncate, checkpoint, metrics, progress)
+    key = ("rollout", policy, record, n_steps, truncate, checkpoint, metrics, cut_at_contact)
+    fn = functools.partial(_run, env, policy, record, n_steps, truncate, checkpoint, metrics, progress,
+                           cut_at_contact=cut_at_contact)
     if not jit:
         return fn
     if progress:  # host loops only: a progress bar is no part of the compiled program
@@ -92,7 +103,8 @@ def _rollout_fn(env: Env, policy, record, n_steps, truncate, checkpoint, metrics
 
 def rollout(env: Env, state: SimState, policy=impedance_policy, params=None, n_steps: int = 1000,
             record: Sequence[str] = ("position", "tracking_error", "tau"), metrics: bool = True,
-            truncate: Optional[int] = None, checkpoint: bool = False, progress: bool = False, jit: bool = True):
+            truncate: Optional[int] = None, checkpoint: bool = False, progress: bool = False, jit: bool = True,
+            cut_at_contact: bool = False):
     """Run ``n_steps`` control periods of every env in ``state`` (``env.step`` in the backend's loop).
 
     Args:
@@ -105,6 +117,12 @@ def rollout(env: Env, state: SimState, policy=impedance_policy, params=None, n_s
       metrics: also return per-env metrics (:mod:`impedax.sim.metrics`, accumulated on the fly).
       truncate: differentiable backends: ``stop_gradient`` on the carried state every ``truncate`` steps
         (truncated BPTT); no effect on the C engine.
+      cut_at_contact: differentiable backends: ``stop_gradient`` on an env's carried state after each control
+        step in which its contact was made or lost (:func:`contact_changed`), the values unchanged. The step
+        map's derivative holds the contact set fixed and misses the change of the event's time (the
+        saltation term), so the sensitivities it carries past a lift-off or touch-down are wrong; cut there,
+        the gradient keeps every exact part (each contact phase's own derivatives and their loss terms up to
+        the event) and drops the wrong remainder. Combine with ``truncate``; no effect on the C engine.
       checkpoint: differentiable backends: rematerialise in reverse mode (``jax.checkpoint``): ``True`` /
         ``"step"`` each step, ``"dots"`` / ``"solver"`` each step keeping matrix products / the constraint
         solver's outputs, ``"every:K"`` blocks of K steps (:mod:`impedax.sim.remat`).
@@ -119,7 +137,7 @@ def rollout(env: Env, state: SimState, policy=impedance_policy, params=None, n_s
     record = tuple(record)
     _check(record, n_steps)
     desc = f"{env.robot.name} x{state.time.shape[0]} ({env.backend})" if progress else None
-    fn = _rollout_fn(env, policy, record, n_steps, truncate, checkpoint, metrics, desc, jit)
+    fn = _rollout_fn(env, policy, record, n_steps, truncate, checkpoint, metrics, desc, jit, bool(cut_at_contact))
     final, traj, acc = fn(state, params, None)
     return final, traj, (M.finish(acc, env.task.success) if metrics else None)
 

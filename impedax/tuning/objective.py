@@ -121,6 +121,9 @@ class Objective:
       parallel: with ``truncate``: the windows side by side, stacked on the env batch (time-parallel
         truncated backpropagation, :mod:`impedax.sim.windows`); one rollout then simulates 2 x B x T
         env-steps (:meth:`gradient_env_steps`).
+      cut_at_contact: cut an env's gradient history after each control step in which its contact was made or
+        lost (``rollout(cut_at_contact=True)``: the derivatives carried past a lift-off miss the event's time
+        and are wrong; the values are unchanged). Not with ``parallel``.
       context: keyword overrides of :class:`LossContext` (e.g. ``position_scale``).
 
     All methods take ``(theta, state)`` with ``state`` from ``env.reset(key, B)``; the loss is the mean over
@@ -132,7 +135,8 @@ class Objective:
     parallel = False
 
     def __init__(self, env: Env, space: Space, loss: Loss, n_steps: int, policy=impedance_policy,
-                 truncate: Optional[int] = None, checkpoint: bool = False, parallel: bool = False, **context):
+                 truncate: Optional[int] = None, checkpoint: bool = False, parallel: bool = False,
+                 cut_at_contact: bool = False, **context):
         if not env.engine.traceable:
             raise ValueError("Objective needs an MJX env (backend='mjx')")
         if int(n_steps) < 1:
@@ -147,6 +151,9 @@ class Objective:
             if self.truncate is None:
                 raise ValueError("parallel=True runs the truncation windows side by side: give truncate=W")
             windows.check_window(self.n_steps, self.truncate)
+        self.cut_at_contact = bool(cut_at_contact)
+        if self.cut_at_contact and self.parallel:
+            raise ValueError("cut_at_contact runs one rollout; it does not combine with parallel windows")
         # True/False, or a remat option of impedax.sim.rollout ('step', 'dots', 'solver', 'every:K')
         self.checkpoint = checkpoint if isinstance(checkpoint, str) else bool(checkpoint)
         self.context = dict(context)
@@ -174,7 +181,8 @@ class Objective:
                                               record=self.loss.records, checkpoint=self.checkpoint, jit=False)
         else:
             _, traj, _ = rollout(self.env, state, self.policy, params, self.n_steps, record=self.loss.records,
-                                 metrics=False, truncate=self.truncate, checkpoint=self.checkpoint, jit=False)
+                                 metrics=False, truncate=self.truncate, checkpoint=self.checkpoint, jit=False,
+                                 cut_at_contact=self.cut_at_contact)
         ctx = LossContext.of(self.env, state, **self.context)
         total, terms = self.loss(traj, ctx)
         return total, {k: jnp.mean(v) for k, v in terms.items()}
