@@ -20,7 +20,8 @@ Variants (``--variants``): ``nominal`` (the model and loss that are scored), ``s
 ``dynamics_grad="tree_constraints"``: MJX's values, the derivatives of the tree's dynamics and of the
 constraint solve on its active set, :mod:`impedax.sim.constraint_grad`), ``tree_cut`` (``tree`` with the
 gradient history of an env cut after each step in which its contact was made or lost:
-``rollout(cut_at_contact=True)``). The smoothed reference is always the
+``rollout(cut_at_contact=True)``), ``tree_continuous`` (``tree`` differentiating the force term on the force faded
+in over the last ``--fade`` [m] of the tool tip's depth, ``force_continuous``: continuous across lift-offs). The smoothed reference is always the
 nominal model with the nominal loss: a variant's gradient is useful when it points where the scored
 objective goes down. ``--dynamics-grad`` sets whose derivatives the other variants take (``mjx``: MJX's own;
 ``tree_constraints``: as the ``tree`` variant, the setting of the tuning runs).
@@ -45,7 +46,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _tune_tasks import build_env  # noqa: E402
 
 
-VARIANTS = ("nominal", "soft", "smooth", "soft_smooth", "tree", "tree_cut")
+VARIANTS = ("nominal", "soft", "smooth", "soft_smooth", "tree", "tree_cut", "tree_continuous")
 
 
 def parse(argv=None):
@@ -63,6 +64,8 @@ def parse(argv=None):
     p.add_argument("--answer", default=None, help="gains file to measure at (default: the task's start gains)")
     p.add_argument("--dynamics-grad", default="mjx", choices=("mjx", "tree_constraints"),
                    help="whose derivatives the variants other than 'tree' take")
+    p.add_argument("--fade", type=float, default=1e-4,
+                   help="tree_continuous: tip depth [m] over which the force is faded in (LossContext.contact_fade)")
     p.add_argument("--force-weight", type=float, default=1.0,
                    help="weight of the force term in every loss here (0: the motion terms only, to see which "
                         "terms the derivatives miss)")
@@ -86,7 +89,7 @@ def parse(argv=None):
     return a
 
 
-def _prefix_losses(env, space, loss, policy, T, horizons, truncate, checkpoint, cut_at_contact=False):
+def _prefix_losses(env, space, loss, policy, T, horizons, truncate, checkpoint, cut_at_contact=False, **context):
     """``f(vec, state) -> (len(H),)`` losses of the first H steps of one T-step rollout, and its AD version
     ``g(vec, state) -> (len(H), d)`` (one forward, the backward pass vmapped over the H cotangents)."""
     import jax
@@ -102,7 +105,7 @@ def _prefix_losses(env, space, loss, policy, T, horizons, truncate, checkpoint, 
         return traj
 
     def losses_of(traj, state):
-        ctx = LossContext.of(env, state)
+        ctx = LossContext.of(env, state, **context)
         return jnp.stack([loss({k: v[:h] for k, v in traj.items()}, ctx)[0] for h in horizons])
 
     def value(vec, state):
@@ -209,11 +212,11 @@ def main(argv=None):
         dg = "tree_constraints" if var.startswith("tree") else a.dynamics_grad
         venv = env if not soft and dg == "mjx" else build_env("panda_wipe", quick, soft=soft, dynamics_grad=dg)[0]
         venv.mjx_model  # put the model outside any trace (built lazily otherwise: a leaked tracer)
-        vloss = tuning.wiping_loss(force_w=a.force_weight, smooth="smooth" in var)
+        vloss = tuning.wiping_loss(force_w=a.force_weight, smooth="smooth" in var, continuous="continuous" in var)
         res["variants"][var] = {}
         for w in a.variant_windows[var]:
             _, grads = _prefix_losses(venv, space, vloss, policies.impedance_policy, T, H, w, not quick,
-                                      cut_at_contact=var == "tree_cut")
+                                      cut_at_contact=var == "tree_cut", contact_fade=a.fade)
             fn = codegen.jit(grads)
             t0 = time.perf_counter()
             jax.block_until_ready(fn(x0, state))  # compile (programs closing over arrays: call, not .lower())

@@ -272,6 +272,31 @@ def test_tool_only_contacts_are_the_same_wipe_as_all_contacts():
     for k in ("q", "contact_force", "tau"):
         np.testing.assert_array_equal(tool[k], all_[k])
     assert np.all(link["contact_force"][-50:] == 0.0)  # the pad no longer touches the table
+    # the loss's tip depth (LossContext.of: the task's plane, the robot's tool) is MuJoCo's pad penetration
+    from impedax.tuning.losses import LossContext, tip_depth
+
+    ctx = LossContext.of(env_tool, env_tool.reset(KEY, 1))
+    L, d = env_tool.engine.layout, mujoco.MjData(m)
+    site, base = int(L.sites[0]), int(L.bases[0])
+    seen = set()
+    for dq in (0.0, 0.3, -0.3):  # settled; joint 6 turned +-0.3 rad
+        d.qpos[:] = env_tool.home.q[0]
+        d.qpos[int(L.dof_adr[0][5])] += dq  # joint 6 tilts the tool: the tip sphere's centre leaves the axis
+        mujoco.mj_forward(m, d)
+        R0, p0 = d.xmat[base].reshape(3, 3), d.xpos[base]  # the flange pose in the arm's root frame
+        quat = np.zeros(4)
+        mujoco.mju_mat2Quat(quat, (R0.T @ d.site_xmat[site].reshape(3, 3)).ravel())
+        pose = dict(position=(R0.T @ (d.site_xpos[site] - p0))[None, None, None], orientation=quat[None, None, None])
+        depth = float(np.asarray(tip_depth(pose, ctx))[0, 0, 0])
+        dist = [d.contact[i].dist for i in range(d.ncon) if pad in (d.contact[i].geom1, d.contact[i].geom2)]
+        if dist:  # in contact: MuJoCo's penetration
+            assert abs(depth + min(dist)) < 1e-6, (dq, depth, dist)
+        else:  # above the table: the tip sphere's lowest point (MuJoCo's geom pose) below the table top
+            top = robot.scene_info["table_top_z"]
+            assert abs(depth - (top - (d.geom_xpos[pad][2] - m.geom_size[pad][0]))) < 1e-9, (dq, depth)
+        assert (depth > 0) == bool(dist)
+        seen.add(bool(dist))
+    assert seen == {True, False}  # a pose in contact and one above the table
     with pytest.raises(ValueError, match="unknown geom"):
         Env(robot, task=Wipe(), contacts=("no_such_geom",))
     with pytest.raises(ValueError, match="needs a robot with a tool"):

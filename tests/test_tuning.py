@@ -120,6 +120,58 @@ def test_force_smooth_is_the_force_term_of_a_low_passed_force():
     assert raw[1] > 0.9 and smooth[1] < 0.1 * raw[1]  # per-step chatter scored, its low-passed mean much less
 
 
+def _tip_depth_reference(plane, offset, pos, quat):
+    """The tip sphere's lowest point below the table top (``plane - offset - radius``, the flange height at touch
+    minus the tool length), the sphere centred ``offset`` along the flange z axis (MuJoCo's rotation matrix)."""
+    import mujoco
+
+    R = np.zeros(9)
+    mujoco.mju_quat2Mat(R, np.asarray(quat, float))
+    centre = np.asarray(pos, float) + R.reshape(3, 3) @ np.array([0.0, 0.0, offset])
+    return plane - offset - centre[2]  # (plane - L) - (centre_z - r), with offset = L - r
+
+
+def test_force_continuous_is_the_force_term_away_from_events_and_continuous_across_them():
+    from impedax.tuning.losses import tip_depth
+
+    plane, offset, fade = 0.30, 0.085, 1e-4
+    ctx = tuning.LossContext(dt=0.001, tau_max=jnp.ones((1, 7)), delta_tau_max=1.0, contact_plane_z=plane,
+                             tool_offset=offset, contact_fade=fade)
+    # tip depth of tilted flanges against MuJoCo's rotation of the tool axis
+    rng = np.random.default_rng(0)
+    quats = rng.normal(size=(5, 4)) * [0.2, 1.0, 0.2, 0.2]
+    quats /= np.linalg.norm(quats, axis=1, keepdims=True)
+    pos = np.column_stack([rng.normal(size=(5, 2)), plane + rng.normal(0, 0.01, 5)])
+    got = tip_depth(dict(position=jnp.asarray(pos)[:, None, None], orientation=jnp.asarray(quats)[:, None, None]), ctx)
+    want = [_tip_depth_reference(plane, offset, p, q) for p, q in zip(pos, quats)]
+    np.testing.assert_allclose(np.asarray(got)[:, 0, 0], want, atol=1e-12)
+    # pointing down: the depth is the plane height minus the flange height
+    down = jnp.asarray([0.0, 1.0, 0.0, 0.0])
+
+    def traj_of(z, f):  # (T, 1, 1) records of T steps at flange heights z and forces f
+        T = len(z)
+        return dict(position=jnp.asarray(np.column_stack([np.zeros((T, 2)), z]))[:, None, None],
+                    orientation=jnp.broadcast_to(down, (T, 1, 1, 4)), contact_force=jnp.asarray(f)[:, None, None],
+                    commanded_force=jnp.full((T, 1, 1), 10.0), active=jnp.ones((T, 1, 1)))
+
+    deep = traj_of(plane - np.linspace(5e-4, 1e-3, 8), np.linspace(8.0, 12.0, 8))
+    np.testing.assert_allclose(tuning.TERMS["force_continuous"](deep, ctx), tuning.TERMS["force"](deep, ctx),
+                               rtol=1e-12)  # deeper than the fade everywhere: the force term itself
+    # a lift-off moved by one step: the last contact step's 11 N at depth e, or no contact at height e
+    for e in (1e-6, 1e-8):
+        on = traj_of(plane - np.array([5e-4, e]), [10.0, 11.0])
+        off = traj_of(plane - np.array([5e-4, -e]), [10.0, 0.0])
+        raw = float(tuning.TERMS["force"](on, ctx)[0] - tuning.TERMS["force"](off, ctx)[0])
+        cont = float(tuning.TERMS["force_continuous"](on, ctx)[0] - tuning.TERMS["force_continuous"](off, ctx)[0])
+        assert raw < -0.4  # the scored term jumps by ~(1 - 0.01) / 2
+        assert abs(cont) < 0.02 * e / 1e-6  # the surrogate's step shrinks with the depth (~f e / (fade f_cmd))
+    loss = tuning.wiping_loss(continuous=True)
+    assert "force_continuous" in loss.weights and {"position", "orientation"} <= set(loss.records)
+    with pytest.raises(ValueError, match="contact_plane_z"):
+        tuning.TERMS["force_continuous"](deep, tuning.LossContext(dt=0.001, tau_max=jnp.ones((1, 7)),
+                                                                 delta_tau_max=1.0))
+
+
 # ------------------------------------------------------------------------------------------ save / load
 
 

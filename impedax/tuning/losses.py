@@ -14,6 +14,9 @@ over envs. Built-in terms (all dimensionless or in SI units, documented per term
                    the commanded normal force
 ``force_smooth``   ``force`` on the force low-passed over ``force_tau`` [s] (first-order, causal): the same
                    target, without the per-step contact chatter (a smoother loss to differentiate)
+``force_continuous`` ``force`` on the force faded to 0 over the last ``contact_fade`` [m] of the tool tip's depth
+                   below the contact plane: continuous in the gains across lift-off and touch-down (where the
+                   per-step force jumps: the training surrogate of ``force`` in contact)
 ``effort``         mean over steps and joints of ``(tau / tau_max)^2`` (controller torque, before bias
                    compensation)
 ``torque_rate``    mean over steps and joints of ``(delta tau / delta_tau_max)^2``
@@ -38,6 +41,8 @@ Array = Any
 
 #: What the built-in terms read from a rollout (pass as ``record=`` to :func:`impedax.sim.rollout`).
 RECORDS = ("tracking_error", "tau_controller", "contact_force", "commanded_force", "active")
+#: What ``force_continuous`` reads besides (the flange pose: the tool tip's depth).
+DEPTH_RECORDS = ("position", "orientation")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -49,6 +54,10 @@ class LossContext:
       tau0: (B, A, n) controller torque before the first recorded step (for the first torque-rate sample).
       position_scale [m], orientation_scale [rad], settle_band [m], settle_width [m], force_tau [s]: scales
       of the terms.
+      contact_plane_z [m]: height (root frame) the flange has when the tool tip just touches the contact plane
+        with the tool pointing down (the wipe: table top + tool length; ``None``: no plane, and
+        ``force_continuous`` cannot be used); tool_offset [m]: flange to the tip sphere's centre along the
+        flange z axis; contact_fade [m]: the tip depth over which ``force_continuous`` fades the force in.
     """
 
     dt: float
@@ -60,12 +69,22 @@ class LossContext:
     settle_band: float = 0.005
     settle_width: float = 0.001
     force_tau: float = 0.02
+    contact_plane_z: Optional[float] = None
+    tool_offset: float = 0.0
+    contact_fade: float = 1e-4
 
     @classmethod
     def of(cls, env, state, **scales) -> "LossContext":
-        """The context of ``env``'s arms (torque and rate limits, control period) for the batch ``state``."""
+        """The context of ``env``'s arms (torque and rate limits, control period) for the batch ``state``; the
+        contact plane from the task's ``surface_z`` (:class:`impedax.sim.tasks.Wipe`) and the tool from the
+        robot's ``scene_info`` (:func:`impedax.sim.wiping_robot`), where they exist."""
+        plane = getattr(getattr(env, "task", None), "surface_z", None)
+        info = getattr(env.robot, "scene_info", None) or {}
+        tool = dict(contact_plane_z=float(plane)) if plane is not None else {}
+        if plane is not None and "tool_length" in info:
+            tool["tool_offset"] = float(info["tool_length"]) - float(info.get("tip_radius", 0.0))
         return cls(dt=env.control_dt, tau_max=jnp.asarray(np.asarray(env._tau_max, float), state.time.dtype),
-                   delta_tau_max=env.config.delta_tau_max, tau0=state.controller.tau, **scales)
+                   delta_tau_max=env.config.delta_tau_max, tau0=state.controller.tau, **{**tool, **scales})
 
 
 def _safe_norm(x, axis=-1, eps=1e-12):
@@ -109,6 +128,25 @@ def force_smooth(traj, ctx: LossContext):
     return force(dict(traj, contact_force=fs), ctx)
 
 
+def tip_depth(traj, ctx: LossContext):
+    """(T, B, A) depth [m] of the tool tip's lowest point below the contact plane (negative: above it), from
+    the flange pose (root frame; quaternion w, x, y, z): a tip sphere centred ``tool_offset`` along the flange z
+    axis, whose lowest point is ``contact_plane_z`` high when the tool points straight down."""
+    if ctx.contact_plane_z is None:
+        raise ValueError("force_continuous needs LossContext.contact_plane_z (a task with a contact plane: Wipe)")
+    q = traj["orientation"]
+    axis_z = 1.0 - 2.0 * (q[..., 1] ** 2 + q[..., 2] ** 2)  # z component of the flange z axis
+    return ctx.contact_plane_z - traj["position"][..., 2] - ctx.tool_offset * (1.0 + axis_z)
+
+
+def force_continuous(traj, ctx: LossContext):
+    # MuJoCo's soft contact holds ~d0 x the push at zero depth and drops to 0 when the tip separates: the force
+    # of the step where that happens jumps, and the loss with it, at a time no derivative sees. Faded in over
+    # the last contact_fade of depth, the force is 0 on both sides of the event and the term is continuous.
+    w = jnp.clip(tip_depth(traj, ctx) / ctx.contact_fade, 0.0, 1.0)
+    return force(dict(traj, contact_force=traj["contact_force"] * w), ctx)
+
+
 def effort(traj, ctx: LossContext):
     u = traj["tau_controller"] / jnp.asarray(ctx.tau_max)
     return _per_env(u * u)
@@ -138,7 +176,7 @@ def settling(traj, ctx: LossContext):
 
 #: Built-in terms by name.
 TERMS: Dict[str, Callable] = dict(tracking=tracking, orientation=orientation, force=force, force_smooth=force_smooth,
-                                  effort=effort,
+                                  force_continuous=force_continuous, effort=effort,
                                   torque_rate=torque_rate, overshoot=overshoot, settling=settling)
 
 
@@ -163,7 +201,8 @@ class Loss:
         if not weights:
             raise ValueError("Loss: give at least one weighted term")
         self.weights = {k: float(v) for k, v in weights.items()}
-        self.records = tuple(dict.fromkeys(RECORDS + tuple(records)))
+        depth = DEPTH_RECORDS if "force_continuous" in self.weights else ()
+        self.records = tuple(dict.fromkeys(RECORDS + depth + tuple(records)))
 
     def per_env(self, traj, ctx: LossContext):
         """(B,) weighted per-env loss and the per-env terms."""
@@ -184,8 +223,13 @@ def tracking_loss(position=1.0, orientation_w=0.5, effort_w=1.0, rate_w=0.1) -> 
     return Loss(dict(tracking=position, orientation=orientation_w, effort=effort_w, torque_rate=rate_w))
 
 
-def wiping_loss(force_w=1.0, position=0.3, orientation_w=0.3, effort_w=1.0, rate_w=0.1, smooth=False) -> Loss:
+def wiping_loss(force_w=1.0, position=0.3, orientation_w=0.3, effort_w=1.0, rate_w=0.1, smooth=False,
+                continuous=False) -> Loss:
     """The wiping loss: normal-force tracking first, then the motion along the surface (``smooth``: the force
-    term on the low-passed force, ``force_smooth``)."""
-    return Loss({"force_smooth" if smooth else "force": force_w, "tracking": position, "orientation": orientation_w,
+    term on the low-passed force, ``force_smooth``; ``continuous``: on the force faded in with the tip's depth,
+    ``force_continuous``, continuous across lift-offs: a surrogate to differentiate, not a score)."""
+    if smooth and continuous:
+        raise ValueError("wiping_loss: smooth or continuous, not both")
+    name = "force_smooth" if smooth else "force_continuous" if continuous else "force"
+    return Loss({name: force_w, "tracking": position, "orientation": orientation_w,
                  "effort": effort_w, "torque_rate": rate_w})
