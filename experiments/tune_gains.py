@@ -17,8 +17,8 @@ Methods (``--methods``):
   bounded gains in the box coordinate 4 sigmoid(theta) - 2, clipped to [-2, 2] after each step), so that an
   optimum on a bound (the 14-gain tracking optimum: every stiffness at its upper, every damping factor at its
   lower bound) is reached in finite steps, not approached through a saturating sigmoid;
-- ``adam_soft`` (wipe only; needs ``--soft-contact`` and/or ``--smooth-force``): ``adam`` differentiating the
-  softened pad model and/or the low-passed force loss, scored like every method on the nominal model and
+- ``adam_soft`` (wipe only; needs ``--soft-contact``, ``--smooth-force`` or ``--continuous-force``): ``adam``
+  differentiating the softened pad model and/or the low-passed (or the event-continuous) force loss, scored like every method on the nominal model and
   loss; with both ``adam`` and ``adam_soft`` in one run the effect of the softening is measured side by side;
 - ``adam_proj_soft``: ``adam_soft`` as projected descent (both of the above: the wipe's gains start on a bound);
 - ``many``: ``--learners`` K Adam learners in one compiled iteration (vmap), learning rates ``--lr`` x
@@ -155,6 +155,10 @@ def parse(argv=None):
     p.add_argument("--cut-at-contact", action="store_true",
                    help="the gradient methods cut an env's gradient history after each step in which its contact "
                         "was made or lost (tuning.Objective(cut_at_contact=True); not with --parallel)")
+    p.add_argument("--continuous-force", action="store_true",
+                   help="wipe: the gradient methods differentiate the force term on the force faded in over the tool "
+                        "tip's last --contact-fade of depth (force_continuous: continuous across lift-offs)")
+    p.add_argument("--contact-fade", type=float, default=1e-4, help="--continuous-force: the fade depth [m]")
     p.add_argument("--smooth-force", action="store_true",
                    help="wipe: the gradient methods differentiate the low-passed force loss (force_smooth)")
     p.add_argument("--no-warmup", action="store_true",
@@ -190,8 +194,10 @@ def parse(argv=None):
     bad = [t for t in a.tasks if t not in TASKS] + [m for m in a.methods if not _valid(m)]
     if bad:
         p.error(f"unknown tasks/methods {bad}; tasks {TASKS}, methods {METHODS}")
-    if any(method_of(m) in SOFT for m in a.methods) and not (a.soft_contact or a.smooth_force):
-        p.error("adam_soft / adam_proj_soft need --soft-contact and/or --smooth-force")
+    if a.smooth_force and a.continuous_force:
+        p.error("--smooth-force or --continuous-force, not both")
+    if any(method_of(m) in SOFT for m in a.methods) and not (a.soft_contact or a.smooth_force or a.continuous_force):
+        p.error("adam_soft / adam_proj_soft need --soft-contact, --smooth-force or --continuous-force")
     if a.cut_at_contact and a.parallel:
         p.error("--cut-at-contact runs one rollout per gradient: not with --parallel")
     if a.grad_iters is not None and a.grad_iters < 1:
@@ -301,14 +307,16 @@ def run_task(name, a, out: Path):
     obj = tuning.Objective(env, space, loss, a.horizon, policy=policy, truncate=a.truncate or None, checkpoint=ck,
                            parallel=par)
     grad_obj = obj  # what the gradient methods differentiate ("adam" the nominal one when "adam_soft" runs)
-    if (a.soft_contact or a.smooth_force) and name != "panda_wipe":
-        raise SystemExit("--soft-contact / --smooth-force apply to panda_wipe only")
-    if name == "panda_wipe" and (a.soft_contact or a.smooth_force):
+    if (a.soft_contact or a.smooth_force or a.continuous_force) and name != "panda_wipe":
+        raise SystemExit("--soft-contact / --smooth-force / --continuous-force apply to panda_wipe only")
+    if name == "panda_wipe" and (a.soft_contact or a.smooth_force or a.continuous_force):
         # gradients of a softened model and/or a smoother loss; every score on the nominal model and loss
         senv = build_env(name, a.quick, soft=dict(solref_time=a.soft_contact))[0] if a.soft_contact else env
-        gloss = tuning.wiping_loss(smooth=True) if a.smooth_force else loss
+        gloss = (tuning.wiping_loss(smooth=True) if a.smooth_force else
+                 tuning.wiping_loss(continuous=True) if a.continuous_force else loss)
+        fade = dict(contact_fade=a.contact_fade) if a.continuous_force else {}
         grad_obj = tuning.Objective(senv, space, gloss, a.horizon, policy=policy, truncate=a.truncate or None,
-                                    checkpoint=ck, parallel=par, cut_at_contact=a.cut_at_contact)
+                                    checkpoint=ck, parallel=par, cut_at_contact=a.cut_at_contact, **fade)
     elif a.cut_at_contact:
         grad_obj = tuning.Objective(env, space, loss, a.horizon, policy=policy, truncate=a.truncate or None,
                                     checkpoint=ck, cut_at_contact=True)
@@ -435,7 +443,8 @@ def run_task(name, a, out: Path):
     return dict(description=desc, params=a.params, init=a.init, remat=ck, solver_grad=a.solver_grad,
                 dynamics_grad=a.dynamics_grad, truncate=a.truncate,
                 parallel_windows=par, soft_contact=a.soft_contact,
-                smooth_force=a.smooth_force, cut_at_contact=a.cut_at_contact, n_params=d, horizon=a.horizon, grad_envs=a.grad_envs,
+                smooth_force=a.smooth_force, continuous_force=a.continuous_force,
+                contact_fade=a.contact_fade if a.continuous_force else None, cut_at_contact=a.cut_at_contact, n_params=d, horizon=a.horizon, grad_envs=a.grad_envs,
                 n_envs=a.n_envs, test_envs=a.test_envs, budget_env_steps=G, bb_budget_env_steps=BB,
                 grad_iters=int(n_iters),
                 popsize=P, compile_s={k: float(v) for k, v in {**obj.compile_s, **(
