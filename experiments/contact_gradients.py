@@ -64,7 +64,7 @@ def parse(argv=None):
     p.add_argument("--answer", default=None, help="gains file to measure at (default: the task's start gains)")
     p.add_argument("--dynamics-grad", default="mjx", choices=("mjx", "tree_constraints"),
                    help="whose derivatives the variants other than 'tree' take")
-    p.add_argument("--fade", type=float, default=1e-4,
+    p.add_argument("--fade", type=float, default=1e-5,
                    help="tree_continuous: tip depth [m] over which the force is faded in (LossContext.contact_fade)")
     p.add_argument("--force-weight", type=float, default=1.0,
                    help="weight of the force term in every loss here (0: the motion terms only, to see which "

@@ -129,8 +129,8 @@ want tfull_track && part tfull_track ${TS:-330} tune_gains.py --tasks panda_trac
 want tmany_iiwa && part tmany_iiwa ${TS:-330} tune_gains.py --tasks iiwa_track --params gains $X14 --truncate ${TM_T:-0} --grad-envs ${TM_E:-4} --grad-iters 45 --learners ${TM_L:-16} --init-spread ${TM_S:-3.0} --val-every ${TM_V:-0} ${TM_A:+--average $TM_A} --dynamics-grad tree --methods ${XP_M:-default,adam_proj,many_proj,cmaes}
 want tmany_track && part tmany_track ${TS:-330} tune_gains.py --tasks panda_track --params gains $X14 --truncate ${TM_T:-0} --grad-envs ${TM_E:-4} --grad-iters 45 --learners ${TM_L:-16} --init-spread ${TM_S:-3.0} --val-every ${TM_V:-0} ${TM_A:+--average $TM_A} --dynamics-grad tree --methods ${XP_M:-default,adam_proj,many_proj,cmaes}
 # session 20 (CPU, results/cpu/twipe_single16_cont*): the wipe's force term jumps when the pad separates (MuJoCo's soft
-# contact holds ~11 N at 6 um of depth); differentiating it faded in over the tip's last 0.1 mm of depth
+# contact holds ~11 N at 6 um of depth); differentiating it faded in over the tip's last 10 um of depth
 # (--continuous-force: tuning.wiping_loss(continuous=True)) turns the derivative's cosine with the smoothed slope at
 # Adam's answer from -0.65 to +0.76. tcont_wipe: one projected learner on that surrogate, full horizon, against the
 # same learner on the nominal loss and CMA-ES with 10x, all scored on the nominal loss (1 024 test envs)
-want tcont_wipe && part tcont_wipe ${TS:-420} tune_gains.py --tasks panda_wipe --params gains $X14 --truncate 0 --grad-envs ${TC_E:-64} --grad-iters ${TC_IT:-120} --val-every 0 --dynamics-grad tree_constraints --continuous-force --contact-fade ${TC_F:-1e-4} --methods ${TC_M:-default,adam_proj,adam_proj_soft,cmaes}
+want tcont_wipe && part tcont_wipe ${TS:-420} tune_gains.py --tasks panda_wipe --params gains $X14 --truncate 0 --grad-envs ${TC_E:-64} --grad-iters ${TC_IT:-120} --val-every 0 --dynamics-grad tree_constraints --continuous-force --contact-fade ${TC_F:-1e-5} --methods ${TC_M:-default,adam_proj,adam_proj_soft,cmaes}

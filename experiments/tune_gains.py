@@ -158,7 +158,7 @@ def parse(argv=None):
     p.add_argument("--continuous-force", action="store_true",
                    help="wipe: the gradient methods differentiate the force term on the force faded in over the tool "
                         "tip's last --contact-fade of depth (force_continuous: continuous across lift-offs)")
-    p.add_argument("--contact-fade", type=float, default=1e-4, help="--continuous-force: the fade depth [m]")
+    p.add_argument("--contact-fade", type=float, default=1e-5, help="--continuous-force: the fade depth [m]")
     p.add_argument("--smooth-force", action="store_true",
                    help="wipe: the gradient methods differentiate the low-passed force loss (force_smooth)")
     p.add_argument("--no-warmup", action="store_true",

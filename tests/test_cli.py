@@ -58,6 +58,7 @@ def test_dynamics_grad_choices_are_the_backends():
     (["tune", "--method", "smoothed", "--smooth-alpha", "1.5"], "--smooth-alpha must be in"),
     (["tune", "--method", "smoothed", "--smooth-alpha", "fast"], "--smooth-alpha: expected a number"),
     (["tune", "--task", "wipe", "--dynamics-grad", "tree"], "--dynamics-grad tree: dynamics_grad='tree' cannot model: contacts"),
+    (["tune", "--task", "reach", "--continuous-force"], "--continuous-force is for a contact task"),
     (["demo", "--delta-tau-max", "0"], "--delta-tau-max: expected a finite number > 0"),
 ])
 def test_bad_arguments_exit_2(argv, msg, capsys):
@@ -266,7 +267,7 @@ def test_tune_command_wiring(tmp_path, monkeypatch, capsys):
     def fake_tune(objective, states, optimizer, n_iters, patience, progress, out_dir, projected):
         seen.update(projected=projected, n_steps=objective.n_steps, backend=objective.env.backend, iters=objective.env.model.opt.iterations,
                     dynamics_grad=objective.env.engine.dynamics_grad,
-                    truncate=objective.truncate, parallel=objective.parallel,
+                    truncate=objective.truncate, parallel=objective.parallel, terms=set(objective.loss.weights),
                     batch=int(states.time.shape[0]), n_iters=n_iters,
                     k0=np.asarray(objective.space.constrain(objective.space.init()).stiffness))
         g = Gains.default(translational=800.0, rotational=70.0)
@@ -296,6 +297,7 @@ def test_tune_command_wiring(tmp_path, monkeypatch, capsys):
     assert cli.main(["tune", "--task", "wipe", "--envs", "1", "--steps", "20", "--iterations", "2", "--eval-envs", "1",
                      "--eval-steps", "50", "--dynamics-grad", "tree_constraints", "--out", str(tmp_path / "w")]) == 0
     assert seen["dynamics_grad"] == "tree_constraints" and seen["backend"] == "mjx"
+    assert "force" in seen["terms"] and "force_continuous" not in seen["terms"]  # the task's own loss by default
     assert "truncation windows gave lower losses" not in capsys.readouterr().out  # 20 steps: nothing to cut
     # over a longer horizon without --truncate the measured advice for contact is printed; with windows it is not
     assert cli.main(["tune", "--task", "wipe", "--envs", "1", "--steps", "100", "--iterations", "2", "--eval-envs", "0",

@@ -200,6 +200,11 @@ def build_parser() -> argparse.ArgumentParser:
                         "smaller reverse program; joint friction and limit forces held; free-space tasks only); "
                         "'tree_constraints': the same plus the constraint solve's derivatives on its active set "
                         "(contacts, limits, friction; for contact tasks such as wipe)")
+    t.add_argument("--continuous-force", action="store_true",
+                   help="contact tasks (wipe): differentiate the force term on the force faded in over the tool tip's "
+                        "last 10 um of depth (tuning.with_continuous_force: continuous across lift-offs, where the "
+                        "scored per-step force jumps and its derivatives mislead; experiments/README_tuning.md, "
+                        "session 20); the best gains are chosen on that surrogate, the held-out comparison is nominal")
     t.add_argument("--patience", type=_positive_int, default=None, help="early stop after this many iterations "
                    "without a 0.1%% improvement")
     t.add_argument("--eval-envs", type=int, default=16,

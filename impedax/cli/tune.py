@@ -89,6 +89,8 @@ def run_tune(args) -> int:
              f"--iterations 5 here, or run on a GPU")
     gains0 = make_gains(args)
     robot, task, cfg, rnd = make_setup(args)
+    if args.continuous_force and not ("force" in task.loss().weights and getattr(task, "contacts", False)):
+        raise UsageError(f"--continuous-force is for a contact task with a force term (wipe), not {args.task!r}")
     try:
         env = tuning.make_env(robot, task=task, controller=cfg, randomization=rnd, dynamics_grad=args.dynamics_grad)
     except ValueError as e:
@@ -96,6 +98,8 @@ def run_tune(args) -> int:
     zero_axes = (2,) if args.task == "wipe" else ()
     space = tuning.gains_space(initial=gains0, zero_stiffness_axes=zero_axes)
     loss = task.loss()  # the task's own tuning loss
+    if args.continuous_force:
+        loss = tuning.with_continuous_force(loss)  # the plane: the bound task's (LossContext.of)
     obj = tuning.Objective(env, space, loss, n_steps=args.steps, truncate=args.truncate, checkpoint=args.checkpoint,
                            parallel=args.parallel)
     opt = {"adam": optax.adam, "sgd": optax.sgd, "adamw": optax.adamw}[args.optimizer](args.lr)

@@ -30,7 +30,8 @@ Modules: :mod:`~impedax.tuning.params` (parameter spaces and transforms), :mod:`
 from impedax.tuning import blackbox, methods, smoothing
 from impedax.tuning.driver import RunResult, run
 from impedax.tuning.io import POLICIES, apply_to_command, apply_to_config, load_gains, load_policy, save_gains
-from impedax.tuning.losses import RECORDS, TERMS, Loss, LossContext, tracking_loss, wiping_loss
+from impedax.tuning.losses import (RECORDS, TERMS, Loss, LossContext, tracking_loss, wiping_loss,
+                                   with_continuous_force)
 from impedax.tuning.loop import TuneResult, tune
 from impedax.tuning.objective import FilterEnv, Objective, WithFilters, check_differentiable, make_env
 from impedax.tuning.params import Bounded, Fixed, Free, LogScale, Softplus, Space, Transform, gains_space, per_element, schedule_space
@@ -42,7 +43,7 @@ METHODS = dict(adam=methods.gradient, many=methods.many, cmaes=blackbox.cmaes, s
 
 __all__ = [
     "Space", "Transform", "LogScale", "Softplus", "Bounded", "Free", "Fixed", "per_element", "gains_space", "schedule_space",
-    "Loss", "LossContext", "TERMS", "RECORDS", "tracking_loss", "wiping_loss",
+    "Loss", "LossContext", "TERMS", "RECORDS", "tracking_loss", "wiping_loss", "with_continuous_force",
     "Objective", "FilterEnv", "WithFilters", "make_env", "check_differentiable",
     "tune", "TuneResult", "Problem", "run", "RunResult", "methods", "blackbox", "smoothing", "METHODS", "save_gains", "load_gains", "load_policy", "POLICIES", "apply_to_command", "apply_to_config",
 ]

@@ -71,7 +71,7 @@ class LossContext:
     force_tau: float = 0.02
     contact_plane_z: Optional[float] = None
     tool_offset: float = 0.0
-    contact_fade: float = 1e-4
+    contact_fade: float = 1e-5
 
     @classmethod
     def of(cls, env, state, **scales) -> "LossContext":
@@ -216,6 +216,16 @@ class Loss:
 
     def __repr__(self):
         return f"Loss({self.weights})"
+
+
+def with_continuous_force(loss: Loss) -> Loss:
+    """``loss`` with its ``force`` term replaced by ``force_continuous`` (same weight): the surrogate to
+    differentiate in contact; score with ``loss`` itself."""
+    if "force" not in loss.weights:
+        raise ValueError(f"with_continuous_force: {loss} has no 'force' term")
+    weights = {("force_continuous" if k == "force" else k): w for k, w in loss.weights.items()}
+    extra = {k: f for k, f in loss.terms.items() if k not in TERMS}
+    return Loss(weights, terms=extra, records=loss.records)
 
 
 def tracking_loss(position=1.0, orientation_w=0.5, effort_w=1.0, rate_w=0.1) -> Loss:
