@@ -12,6 +12,8 @@ element ``i`` alone moved from ``A``'s value to ``C``'s (a scan of ``--element-p
 
     python experiments/gain_slice.py --run experiments/results/gpu/2026-12-17-s12/call3/tiiwa_track \\
         --out experiments/results/cpu/gain_slice_iiwa
+
+``--blackbox-run``: the answer C from another run of the same task and test envs.
 """
 
 from __future__ import annotations
@@ -31,6 +33,7 @@ def parse(argv=None):
     p = run_parser(__doc__, 1, "out/gain_slice")
     p.add_argument("--gradient", default="adam_proj", help="method of the answer A")
     p.add_argument("--blackbox", default="cmaes", help="method of the answer C")
+    p.add_argument("--blackbox-run", default=None, help="tune_gains.py folder of the answer C (default: --run)")
     p.add_argument("--points", type=int, default=11, help="points on the line, ends included")
     p.add_argument("--element-points", type=int, default=6, help="points of each element's scan, ends included")
     p.add_argument("--min-du", type=float, default=0.1, help="elements moved alone: |u_A - u_C| above this")
@@ -62,8 +65,8 @@ def main(argv=None):
     from impedax import tuning
 
     run, _, task, space, score = open_run(a)
-    load = lambda m: tuning.load_policy(run / task / f"{m}_params.json")[1]  # noqa: E731
-    gA, gC = load(a.gradient), load(a.blackbox)
+    load = lambda r, m: tuning.load_policy(Path(r) / task / f"{m}_params.json")[1]  # noqa: E731
+    gA, gC = load(run, a.gradient), load(a.blackbox_run or run, a.blackbox)
     tA, tC = (np.asarray(space.ravel(space.unconstrain(g)), float) for g in (gA, gC))
     at = lambda v: space.constrain(space.unravel(jnp.asarray(v, jnp.float32)))  # noqa: E731
     t0 = time.perf_counter()

@@ -2,7 +2,9 @@
 
 Part 1, for each tuned answer (``--answers run:method ...``, tune_gains.py output folders): on tune_gains'
 first ``--n-envs`` test envs (seed 10 000), how often the pad leaves the table after its first contact (the
-contact force falls to zero), for how many control steps, and when the first lift-off starts.
+contact force falls to zero), for how many control steps, and when the first lift-off starts; at each lift-off,
+the contact force of the last step in contact and the tool tip's depth there (``tuning.losses.tip_depth``: the
+force drops from that value to zero as the tip leaves the plane), and how high the tip gets while off.
 
 Part 2 (``--scan run:method``): the line ``theta_A + h e_i`` through one answer along one element ``i``
 (``--element``, unconstrained units, ``--points`` points in ``[-span, span]``) on ``--scan-envs`` envs (seed
@@ -60,13 +62,13 @@ def main(argv=None):
     from _tune_tasks import controller
     from impedax import tuning
     from impedax.sim import rollout, tasks
-    from impedax.tuning.losses import LossContext
+    from impedax.tuning.losses import LossContext, tip_depth
 
     e = tasks.get("panda_wipe")
     robot = e.load_robot()
     env = e.make_env(robot, backend="mujoco", controller=controller(robot, False))
     space, loss = e.gains_space(), e.loss()
-    rec = tuple(sorted(set(loss.records) | {"contact_force"}))
+    rec = tuple(sorted(set(loss.records) | {"contact_force", "position", "orientation"}))
 
     def load(spec):
         run, _, method = spec.rpartition(":")
@@ -74,19 +76,30 @@ def main(argv=None):
 
     def simulate(gains, states):
         _, traj, _ = rollout(env, states, params=gains, n_steps=a.horizon, record=rec, metrics=False)
-        terms = loss(traj, LossContext.of(env, states))[1]
-        return np.asarray(traj["contact_force"])[:, :, 0], {k: np.asarray(v, float) for k, v in terms.items()}
+        ctx = LossContext.of(env, states)
+        terms = loss(traj, ctx)[1]
+        return (np.asarray(traj["contact_force"])[:, :, 0], {k: np.asarray(v, float) for k, v in terms.items()},
+                np.asarray(tip_depth(traj, ctx))[:, :, 0])  # (T, B) force [N], per-env terms, (T, B) tip depth [m]
 
     t0 = time.perf_counter()
     out = dict(args=vars(a), answers={})
     test = env.reset(jax.random.PRNGKey(10_000), a.n_envs)
     for spec in a.answers:
-        force, terms = simulate(load(spec), test)
+        force, terms, depth = simulate(load(spec), test)
         lifts, off, first = contact_events(force)
         row = dict(envs_with_lift_off=float(np.mean(lifts > 0)), lift_offs_per_env=float(lifts.mean()),
                    off_contact_steps_per_env=float(off.mean()), first_lift_off_step_median=(
                        float(np.median(first[first >= 0])) if np.any(first >= 0) else None),
                    loss_terms={k: float(v.mean()) for k, v in terms.items()})
+        on = force > 1e-6
+        last = on[:-1] & ~on[1:]  # the last step in contact before a lift-off
+        if last.any():
+            pct = lambda x: [float(v) for v in np.percentile(x, [0, 50, 100])]  # noqa: E731
+            row.update(force_before_lift_off_N=pct(force[:-1][last]), depth_before_lift_off_m=pct(depth[:-1][last]),
+                       height_while_off_m=pct(-depth[~on & np.maximum.accumulate(on, axis=0)]))
+            print(f"  before a lift-off: force {row['force_before_lift_off_N'][1]:.2f} N (median) at tip depth "
+                  f"{row['depth_before_lift_off_m'][1] * 1e6:.1f} um; off the table up to "
+                  f"{row['height_while_off_m'][2] * 1e6:.0f} um", flush=True)
         out["answers"][spec] = row
         print(f"{spec}: lift-off in {row['envs_with_lift_off']:.0%} of envs, {row['lift_offs_per_env']:.2f} per env, "
               f"{row['off_contact_steps_per_env']:.1f} steps off contact, first at step "
@@ -101,7 +114,7 @@ def main(argv=None):
         for h in hs:
             x = x0.copy()
             x[a.element] += h
-            force, terms = simulate(space.constrain(space.unravel(jnp.asarray(x, jnp.float32))), states)
+            force, terms, _ = simulate(space.constrain(space.unravel(jnp.asarray(x, jnp.float32))), states)
             F.append(terms["force"])
             OFF.append(contact_events(force)[1])
         F, OFF = np.array(F), np.array(OFF)

@@ -298,14 +298,18 @@ def test_tune_command_wiring(tmp_path, monkeypatch, capsys):
                      "--eval-steps", "50", "--dynamics-grad", "tree_constraints", "--out", str(tmp_path / "w")]) == 0
     assert seen["dynamics_grad"] == "tree_constraints" and seen["backend"] == "mjx"
     assert "force" in seen["terms"] and "force_continuous" not in seen["terms"]  # the task's own loss by default
-    assert "truncation windows gave lower losses" not in capsys.readouterr().out  # 20 steps: nothing to cut
-    # over a longer horizon without --truncate the measured advice for contact is printed; with windows it is not
+    assert "note: in contact" not in capsys.readouterr().out  # 20 steps: no lift-off to speak of
+    # over a longer horizon the measured advice for contact is printed: the continuous force, the full horizon
     assert cli.main(["tune", "--task", "wipe", "--envs", "1", "--steps", "100", "--iterations", "2", "--eval-envs", "0",
                      "--out", str(tmp_path / "w100")]) == 0
-    assert "try --truncate 25 --parallel" in capsys.readouterr().out and seen["truncate"] is None
+    assert "try --continuous-force without --truncate" in capsys.readouterr().out and seen["truncate"] is None
     assert cli.main(["tune", "--task", "wipe", "--envs", "1", "--steps", "100", "--iterations", "2", "--eval-envs", "0",
-                     "--truncate", "50", "--parallel", "--out", str(tmp_path / "w50")]) == 0
-    assert "try --truncate" not in capsys.readouterr().out and seen["truncate"] == 50
+                     "--continuous-force", "--truncate", "50", "--parallel", "--out", str(tmp_path / "w50")]) == 0
+    assert "try without --truncate" in capsys.readouterr().out and seen["truncate"] == 50
+    assert "force_continuous" in seen["terms"] and "force" not in seen["terms"]  # the surrogate is differentiated
+    assert cli.main(["tune", "--task", "wipe", "--envs", "1", "--steps", "100", "--iterations", "2", "--eval-envs", "0",
+                     "--continuous-force", "--out", str(tmp_path / "wc")]) == 0
+    assert "note:" not in capsys.readouterr().out  # following the advice: nothing to say
 
     # --method smoothed runs tuning.smoothing.smoothed through the driver (here replaced: its tests are test_smoothing's)
     def fake_run(method, problem, **kw):

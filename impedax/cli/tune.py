@@ -46,12 +46,22 @@ def _run_method(args, tuning, obj, opt, B, val, out):
                              stopped=r.stopped, compile_s=r.compile_s)
 
 
-def _contact_without_windows(args, task) -> bool:
-    """Whether a run differentiates a contact task over its whole horizon (no ``--truncate``) of >= 100 steps:
-    the case where the measured advice is to truncate."""
+def _contact_advice(args, task):
+    """The measured advice for a run that differentiates a contact task over >= 100 steps (None otherwise): the
+    event-continuous force loss, over the whole horizon (experiments/README_tuning.md, session 20)."""
     method = getattr(args, "method", "gradient")
     uses_derivatives = method in ("gradient", "many") or (method == "smoothed" and args.smooth_alpha != 0)
-    return bool(getattr(task, "contacts", False)) and uses_derivatives and args.truncate is None and args.steps >= 100
+    if not (getattr(task, "contacts", False) and uses_derivatives and args.steps >= 100):
+        return None
+    if not args.continuous_force:
+        return ("note: in contact the scored force jumps when the tool lifts off and its derivatives mislead; "
+                "differentiating the event-continuous force did best (the wipe, one learner over the full 300 "
+                "steps: 0.579 against 0.700 on the scored force, 0.652 through windows of 25; "
+                "experiments/README_tuning.md, session 20): try --continuous-force without --truncate")
+    if args.truncate is not None:
+        return ("note: with --continuous-force the full horizon did better than windows (the wipe: 0.579 against "
+                "0.611 through windows of 25; experiments/README_tuning.md, session 20): try without --truncate")
+    return None
 
 
 def run_tune(args) -> int:
@@ -106,10 +116,9 @@ def run_tune(args) -> int:
     _say(f"impedax tune: {robot.name}, task {args.task}, {B} envs x {args.steps} steps per iteration, "
          f"{args.iterations} iterations of {args.optimizer}(lr={args.lr}), randomization {args.randomize}, "
          f"on {_device_line()}")
-    if _contact_without_windows(args, task):
-        _say("note: in contact, truncation windows gave lower losses than the full horizon (the wipe, windows of 25 "
-             "of 300 steps: 5.2-6.8 % lower over three seeds; experiments/README_tuning.md, session 19): try "
-             "--truncate 25 --parallel")
+    advice = _contact_advice(args, task)
+    if advice:
+        _say(advice)
     states = env.reset(jax.random.PRNGKey(args.seed), B)
     if getattr(args, "method", "gradient") == "gradient":
         res = tuning.tune(obj, states, opt, n_iters=args.iterations, patience=args.patience, progress=args.progress,
