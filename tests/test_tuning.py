@@ -167,6 +167,13 @@ def test_force_continuous_is_the_force_term_away_from_events_and_continuous_acro
         assert abs(cont) < 0.02 * e / 1e-6  # the surrogate's step shrinks with the depth (~f e / (fade f_cmd))
     loss = tuning.wiping_loss(continuous=True)
     assert "force_continuous" in loss.weights and {"position", "orientation"} <= set(loss.records)
+    user = tuning.Loss(dict(force=2.0, tracking=0.5, mine=3.0), terms=dict(mine=lambda tr, c: tr["tau"][0, :, 0]),
+                       records=("tau",))
+    swapped = tuning.with_continuous_force(user)  # the same weights, the force term swapped, user terms kept
+    assert swapped.weights == dict(force_continuous=2.0, tracking=0.5, mine=3.0)
+    assert {"tau", "position", "orientation"} <= set(swapped.records) and swapped.terms["mine"] is user.terms["mine"]
+    with pytest.raises(ValueError, match="no 'force' term"):
+        tuning.with_continuous_force(tuning.tracking_loss())
     with pytest.raises(ValueError, match="contact_plane_z"):
         tuning.TERMS["force_continuous"](deep, tuning.LossContext(dt=0.001, tau_max=jnp.ones((1, 7)),
                                                                  delta_tau_max=1.0))
