@@ -118,11 +118,11 @@ def rollout(env: Env, state: SimState, policy=impedance_policy, params=None, n_s
       truncate: differentiable backends: ``stop_gradient`` on the carried state every ``truncate`` steps
         (truncated BPTT); no effect on the C engine.
       cut_at_contact: differentiable backends: ``stop_gradient`` on an env's carried state after each control
-        step in which its contact was made or lost (:func:`contact_changed`), the values unchanged. The step
-        map's derivative holds the contact set fixed and misses the change of the event's time (the
-        saltation term), so the sensitivities it carries past a lift-off or touch-down are wrong; cut there,
-        the gradient keeps every exact part (each contact phase's own derivatives and their loss terms up to
-        the event) and drops the wrong remainder. Combine with ``truncate``; no effect on the C engine.
+        step in which its contact was made or lost (:func:`contact_changed`), the values unchanged: the step
+        map's derivative holds the contact set fixed and misses the event's time, and this drops what it
+        carries past an event. A diagnostic: on the wipe it changed nothing (the error there is the force's own
+        jump at a lift-off, :func:`impedax.tuning.with_continuous_force`). Combine with ``truncate``; no effect
+        on the C engine.
       checkpoint: differentiable backends: rematerialise in reverse mode (``jax.checkpoint``): ``True`` /
         ``"step"`` each step, ``"dots"`` / ``"solver"`` each step keeping matrix products / the constraint
         solver's outputs, ``"every:K"`` blocks of K steps (:mod:`impedax.sim.remat`).

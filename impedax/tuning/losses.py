@@ -79,7 +79,7 @@ class LossContext:
         contact plane from the task's ``surface_z`` (:class:`impedax.sim.tasks.Wipe`) and the tool from the
         robot's ``scene_info`` (:func:`impedax.sim.wiping_robot`), where they exist."""
         plane = getattr(getattr(env, "task", None), "surface_z", None)
-        info = getattr(env.robot, "scene_info", None) or {}
+        info = getattr(getattr(env, "robot", None), "scene_info", None) or {}
         tool = dict(contact_plane_z=float(plane)) if plane is not None else {}
         if plane is not None and "tool_length" in info:
             tool["tool_offset"] = float(info["tool_length"]) - float(info.get("tip_radius", 0.0))
@@ -130,8 +130,9 @@ def force_smooth(traj, ctx: LossContext):
 
 def tip_depth(traj, ctx: LossContext):
     """(T, B, A) depth [m] of the tool tip's lowest point below the contact plane (negative: above it), from
-    the flange pose (root frame; quaternion w, x, y, z): a tip sphere centred ``tool_offset`` along the flange z
-    axis, whose lowest point is ``contact_plane_z`` high when the tool points straight down."""
+    the flange pose (root frame, z up, the plane level in it; quaternion w, x, y, z): a tip sphere centred
+    ``tool_offset`` along the flange z axis, whose lowest point is ``contact_plane_z`` high when the tool points
+    straight down."""
     if ctx.contact_plane_z is None:
         raise ValueError("force_continuous needs LossContext.contact_plane_z (a task with a contact plane: Wipe)")
     q = traj["orientation"]

@@ -122,8 +122,7 @@ class Objective:
         truncated backpropagation, :mod:`impedax.sim.windows`); one rollout then simulates 2 x B x T
         env-steps (:meth:`gradient_env_steps`).
       cut_at_contact: cut an env's gradient history after each control step in which its contact was made or
-        lost (``rollout(cut_at_contact=True)``: the derivatives carried past a lift-off miss the event's time
-        and are wrong; the values are unchanged). Not with ``parallel``.
+        lost (``rollout(cut_at_contact=True)``, a diagnostic; the values are unchanged). Not with ``parallel``.
       context: keyword overrides of :class:`LossContext` (e.g. ``position_scale``).
 
     All methods take ``(theta, state)`` with ``state`` from ``env.reset(key, B)``; the loss is the mean over
