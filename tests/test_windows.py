@@ -117,18 +117,24 @@ def test_trajectory_and_gradient_equal_sequential_truncation(toy, checkpoint):
     assert np.max(np.abs(np.asarray(g_par - g_full))) > 1e-3 * np.max(np.abs(np.asarray(g_full)))
 
 
+def _numpy_step(x, v, t, kk, dd):
+    """One step of the toy in NumPy, written apart from the JAX env: ``(x, v, t, tracking error, u)``."""
+    r = np.stack([np.sin(3.0 * t), np.cos(2.0 * t)], -1)
+    u = kk * (r - x) - dd * v
+    v = v + DT * u
+    x = x + DT * v
+    t = t + DT
+    return x, v, t, x - np.stack([np.sin(3.0 * t), np.cos(2.0 * t)], -1), u
+
+
 def _numpy_truncated_gradient(x0, k, d, T, W, h=1e-6):
     """Independent reference: the nominal trajectory gives each window's start (x, v, t); the truncated
     loss sums each window's loss simulated from that fixed start; its gradient by central differences."""
     def sim(x, v, t, kk, dd, n):
         es, us = [], []
         for _ in range(n):
-            r = np.stack([np.sin(3.0 * t), np.cos(2.0 * t)], -1)
-            u = kk * (r - x) - dd * v
-            v = v + DT * u
-            x = x + DT * v
-            t = t + DT
-            es.append(x - np.stack([np.sin(3.0 * t), np.cos(2.0 * t)], -1))
+            x, v, t, e, u = _numpy_step(x, v, t, kk, dd)
+            es.append(e)
             us.append(u)
         return x, v, t, es, us
 
@@ -179,12 +185,8 @@ def _numpy_cut_gradient(x0, k, d, T, h=1e-6):
         x, v, t, f = x0.copy(), np.zeros_like(x0), 0.0, np.zeros(x0.shape[0])
         es, us, states = [], [], []
         for i in range(T):
-            r = np.stack([np.sin(3.0 * t), np.cos(2.0 * t)], -1)
-            u = kk * (r - x) - dd * v
-            v = v + DT * u
-            x = x + DT * v
-            t = t + DT
-            es.append(x - np.stack([np.sin(3.0 * t), np.cos(2.0 * t)], -1))
+            x, v, t, e, u = _numpy_step(x, v, t, kk, dd)
+            es.append(e)
             us.append(u)
             f_new = np.maximum(x[:, 0] - _ToyContactEnv.WALL, 0.0)
             if nominal is not None:
