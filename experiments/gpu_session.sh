@@ -133,4 +133,4 @@ want tmany_track && part tmany_track ${TS:-330} tune_gains.py --tasks panda_trac
 # (--continuous-force: tuning.wiping_loss(continuous=True)) turns the derivative's cosine with the smoothed slope at
 # Adam's answer from -0.65 to +0.76. tcont_wipe: one projected learner on that surrogate, full horizon, against the
 # same learner on the nominal loss and CMA-ES with 10x, all scored on the nominal loss (1 024 test envs)
-want tcont_wipe && part tcont_wipe ${TS:-420} tune_gains.py --tasks panda_wipe --params gains $X14 --truncate 0 --grad-envs ${TC_E:-64} --grad-iters ${TC_IT:-120} --val-every 0 --dynamics-grad tree_constraints --continuous-force --contact-fade ${TC_F:-1e-5} --methods ${TC_M:-default,adam_proj,adam_proj_soft,cmaes}
+want tcont_wipe && part tcont_wipe ${TS:-540} tune_gains.py --tasks panda_wipe --params gains $X14 --method-time-s ${TC_T:-60} --truncate 0 --grad-envs ${TC_E:-64} --grad-iters ${TC_IT:-120} --val-every 0 --dynamics-grad tree_constraints --continuous-force --contact-fade ${TC_F:-1e-5} --methods ${TC_M:-default,adam_proj,adam_proj_soft,cmaes}
