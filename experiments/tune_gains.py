@@ -309,17 +309,14 @@ def run_task(name, a, out: Path):
     grad_obj = obj  # what the gradient methods differentiate ("adam" the nominal one when "adam_soft" runs)
     if (a.soft_contact or a.smooth_force or a.continuous_force) and name != "panda_wipe":
         raise SystemExit("--soft-contact / --smooth-force / --continuous-force apply to panda_wipe only")
-    if name == "panda_wipe" and (a.soft_contact or a.smooth_force or a.continuous_force):
-        # gradients of a softened model and/or a smoother loss; every score on the nominal model and loss
+    if a.soft_contact or a.smooth_force or a.continuous_force or a.cut_at_contact:
+        # gradients of a softened model, a smoother loss and/or cut at contact events; every score on the nominal
         senv = build_env(name, a.quick, soft=dict(solref_time=a.soft_contact))[0] if a.soft_contact else env
         gloss = (tuning.wiping_loss(smooth=True) if a.smooth_force else
-                 tuning.wiping_loss(continuous=True) if a.continuous_force else loss)
+                 tuning.with_continuous_force(loss) if a.continuous_force else loss)
         fade = dict(contact_fade=a.contact_fade) if a.continuous_force else {}
         grad_obj = tuning.Objective(senv, space, gloss, a.horizon, policy=policy, truncate=a.truncate or None,
                                     checkpoint=ck, parallel=par, cut_at_contact=a.cut_at_contact, **fade)
-    elif a.cut_at_contact:
-        grad_obj = tuning.Objective(env, space, loss, a.horizon, policy=policy, truncate=a.truncate or None,
-                                    checkpoint=ck, cut_at_contact=True)
     if a.solver_grad != "full":  # the forward values are unchanged: only the gradient programs differ
         for o in {id(obj): obj, id(grad_obj): grad_obj}.values():
             o.env.engine.solver_grad = a.solver_grad

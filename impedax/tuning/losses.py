@@ -241,6 +241,6 @@ def wiping_loss(force_w=1.0, position=0.3, orientation_w=0.3, effort_w=1.0, rate
     ``force_continuous``, continuous across lift-offs: a surrogate to differentiate, not a score)."""
     if smooth and continuous:
         raise ValueError("wiping_loss: smooth or continuous, not both")
-    name = "force_smooth" if smooth else "force_continuous" if continuous else "force"
-    return Loss({name: force_w, "tracking": position, "orientation": orientation_w,
+    loss = Loss({"force_smooth" if smooth else "force": force_w, "tracking": position, "orientation": orientation_w,
                  "effort": effort_w, "torque_rate": rate_w})
+    return with_continuous_force(loss) if continuous else loss

@@ -129,9 +129,10 @@ class Objective:
     the B envs (and arms). They return ``(loss, terms)`` with ``terms`` the env-mean of each loss term.
     """
 
-    #: windows side by side in the gradient programs (set by ``__init__``; the class default serves subclasses
-    #: that build their own state)
+    #: windows side by side / the cut at contact events in the gradient programs (set by ``__init__``; the class
+    #: defaults serve subclasses that build their own state)
     parallel = False
+    cut_at_contact = False
 
     def __init__(self, env: Env, space: Space, loss: Loss, n_steps: int, policy=impedance_policy,
                  truncate: Optional[int] = None, checkpoint: bool = False, parallel: bool = False,
@@ -167,13 +168,15 @@ class Objective:
 
     def gradient_loss(self, theta, state):
         """:meth:`rollout_loss` as the gradient programs compute it: the same value; with ``parallel`` the
-        truncation windows side by side (what :meth:`value_and_grad` differentiates); otherwise
-        :meth:`rollout_loss` itself (which subclasses may override)."""
+        truncation windows side by side (what :meth:`value_and_grad` differentiates), with ``cut_at_contact``
+        the rollout cut at contact events; otherwise :meth:`rollout_loss` itself (which subclasses may override)."""
         if self.parallel:
             return self._loss(theta, state, windowed=True)
+        if self.cut_at_contact:  # the gradient programs only: the forward ones need no cut
+            return self._loss(theta, state, windowed=False, cut=True)
         return self.rollout_loss(theta, state)
 
-    def _loss(self, theta, state, windowed):
+    def _loss(self, theta, state, windowed, cut=False):
         params = self.space.constrain(theta)
         if windowed:
             _, traj = windows.rollout_windows(self.env, state, self.policy, params, self.n_steps, self.truncate,
@@ -181,7 +184,7 @@ class Objective:
         else:
             _, traj, _ = rollout(self.env, state, self.policy, params, self.n_steps, record=self.loss.records,
                                  metrics=False, truncate=self.truncate, checkpoint=self.checkpoint, jit=False,
-                                 cut_at_contact=self.cut_at_contact)
+                                 cut_at_contact=cut)
         ctx = LossContext.of(self.env, state, **self.context)
         total, terms = self.loss(traj, ctx)
         return total, {k: jnp.mean(v) for k, v in terms.items()}
