@@ -36,6 +36,8 @@ def run_parser(doc: str, chunks: int, out: str) -> argparse.ArgumentParser:
     p.add_argument("--n-envs", type=int, default=128)
     p.add_argument("--chunks", type=int, default=chunks, help="test chunks of --n-envs (seeds 10000 + i)")
     p.add_argument("--horizon", type=int, default=300)
+    p.add_argument("--continuous-force", action="store_true",
+                   help="score the event-continuous force surrogate (tuning.with_continuous_force), not the task's loss")
     p.add_argument("--out", default=out)
     return p
 
@@ -45,7 +47,8 @@ def open_run(a):
     run = Path(a.run)
     res = json.loads((run / "results.json").read_text())
     task = a.task or next(iter(res["tasks"]))
-    return (run, res, task) + c_engine_scorer(task, a.n_envs, a.chunks, a.horizon)
+    return (run, res, task) + c_engine_scorer(task, a.n_envs, a.chunks, a.horizon,
+                                              continuous_force=getattr(a, "continuous_force", False))
 
 
 def parse(argv=None):
@@ -70,12 +73,15 @@ def snapped(space, theta_vec, snap):
     return v, np.flatnonzero(lo | hi).tolist()
 
 
-def c_engine_scorer(task: str, n_envs: int, chunks: int, horizon: int):
+def c_engine_scorer(task: str, n_envs: int, chunks: int, horizon: int, continuous_force: bool = False):
     """``(space, score)`` for ``task``: its 14-gain space (tune_gains' base space, without building an MJX env) and
     ``score(gains) -> float``, the mean tuning loss on MuJoCo's C engine over tune_gains' test envs (seeds
-    10 000 + i, ``chunks`` x ``n_envs``, ``horizon`` control steps)."""
+    10 000 + i, ``chunks`` x ``n_envs``, ``horizon`` control steps). ``continuous_force``: the loss with its force
+    term swapped for the event-continuous one (:func:`impedax.tuning.with_continuous_force`, the task's default
+    fade), the surrogate that ``tune_gains.py --continuous-force`` differentiates."""
     import jax
 
+    from impedax import tuning
     from impedax.sim import rollout, tasks
     from impedax.tuning.losses import LossContext
 
@@ -83,6 +89,8 @@ def c_engine_scorer(task: str, n_envs: int, chunks: int, horizon: int):
     robot = e.load_robot()
     env = e.make_env(robot, backend="mujoco", controller=controller(robot, False))
     loss, space = e.loss(), e.gains_space()
+    if continuous_force:
+        loss = tuning.with_continuous_force(loss)
     states = [env.reset(jax.random.PRNGKey(10_000 + i), n_envs) for i in range(chunks)]
 
     def score(gains):
@@ -92,6 +100,7 @@ def c_engine_scorer(task: str, n_envs: int, chunks: int, horizon: int):
             out.append(np.atleast_1d(np.asarray(loss(traj, LossContext.of(env, st))[0])))
         return float(np.mean(np.concatenate(out)))
 
+    score.loss = loss  # what it scores (the task's loss, or its surrogate)
     return space, score
 
 

@@ -184,3 +184,47 @@ def test_contact_gradients_smoothed_estimate_and_its_ceiling_on_a_closed_form():
     two = cg.smoothed_gradient(lp, lm, eps, sigma)[0]
     assert two.shape == (2, d) and np.allclose(two[1], est)
     assert cg.noise_ceiling(-0.2) == 0.0
+
+
+def test_descent_check_ratio_is_one_for_the_right_derivative_and_not_for_a_wrong_one():
+    """experiments/descent_check.taylor_check on L(x) = b.x + x.A.x / 2 (A positive definite): along the right
+    gradient the change over -eps|g| is 1 - eps g.A.g / (2|g|^3) in closed form; a derivative with one element's
+    sign flipped, or a random one, shows ratios away from 1 at every small step."""
+    from descent_check import taylor_check
+
+    rng = np.random.default_rng(1)
+    d = 14
+    b, x0 = rng.normal(size=d), rng.normal(size=d)
+    a = rng.normal(size=(d, d))
+    a = a @ a.T / d + np.eye(d)
+
+    def values(c):
+        return c @ b + 0.5 * np.einsum("ni,ij,nj->n", c, a, c)
+
+    g = b + a @ x0
+    steps = [1e-4, 1e-3, 1e-2, 1e-1]
+    out = taylor_check(values, g, x0, steps)
+    n = np.linalg.norm(g)
+    closed = [1 - e * (g @ a @ g) / (2 * n ** 3) for e in steps]
+    np.testing.assert_allclose(out["ratio"], closed, rtol=1e-6)
+    np.testing.assert_allclose(out["loss0"], values(x0[None])[0])
+    assert out["cands"].shape == (len(steps) + 1, d) and np.allclose(out["cands"][0], x0)
+    wrong = g.copy()
+    i = int(np.argmax(np.abs(g)))
+    wrong[i] = -wrong[i]
+    for bad in (wrong, rng.normal(size=d)):
+        r = np.asarray(taylor_check(values, bad, x0, steps[:2])["ratio"])
+        assert np.all(np.abs(r - 1) > 0.05), r
+    assert np.all(np.isnan(taylor_check(values, np.zeros(d), x0, steps)["ratio"]))
+
+
+def test_c_engine_scorer_scores_the_continuous_force_surrogate_on_request():
+    """bound_gap.c_engine_scorer(continuous_force=True) scores the loss with its force term swapped for
+    force_continuous (what tune_gains.py --continuous-force differentiates), and the task's own loss otherwise."""
+    from bound_gap import c_engine_scorer
+
+    _, nominal = c_engine_scorer("panda_wipe", 1, 1, 5)
+    _, surrogate = c_engine_scorer("panda_wipe", 1, 1, 5, continuous_force=True)
+    assert "force" in nominal.loss.weights and "force_continuous" not in nominal.loss.weights
+    assert "force_continuous" in surrogate.loss.weights and "force" not in surrogate.loss.weights
+    assert surrogate.loss.weights["force_continuous"] == nominal.loss.weights["force"]
