@@ -284,6 +284,18 @@ def test_losses(obj, vecs, test_batches, P):
     return out
 
 
+def steps_ratios(results, gm, bb):
+    """The env-steps to the target of the fastest black-box method in ``bb`` over the gradient method ``gm``'s,
+    without and with the validation's env-steps: ``{steps_ratio_best_baseline, ..._with_val}`` (None where no
+    black-box method reached the target)."""
+    out = {}
+    for key, ratio in (("steps_to_target", "steps_ratio_best_baseline"),
+                       ("steps_to_target_with_val", "steps_ratio_best_baseline_with_val")):
+        s_bb = [results[m][key] for m in bb if results[m][key]]
+        out[ratio] = min(s_bb) / results[gm][key] if s_bb else None
+    return out
+
+
 def run_task(name, a, out: Path):
     import jax
     import jax.numpy as jnp
@@ -416,10 +428,7 @@ def run_task(name, a, out: Path):
         results[m].update(steps_to_target=s, wall_to_target=w,
                           steps_to_target_with_val=None if s is None else s + r.val_env_steps_at(s))
     if gm and target is not None and results[gm]["steps_to_target"]:
-        for key, name in (("steps_to_target", "steps_ratio_best_baseline"),
-                          ("steps_to_target_with_val", "steps_ratio_best_baseline_with_val")):
-            s_bb = [results[m][key] for m in bb if results[m][key]]
-            results[gm][name] = min(s_bb) / results[gm][key] if s_bb else None
+        results[gm].update(steps_ratios(results, gm, bb))
     tdir = out / name
     tdir.mkdir(parents=True, exist_ok=True)
     pol_name = {"gains": None, "schedule": "schedule", "mlp": "mlp"}[a.params]

@@ -228,3 +228,27 @@ def test_c_engine_scorer_scores_the_continuous_force_surrogate_on_request():
     assert "force" in nominal.loss.weights and "force_continuous" not in nominal.loss.weights
     assert "force_continuous" in surrogate.loss.weights and "force" not in surrogate.loss.weights
     assert surrogate.loss.weights["force_continuous"] == nominal.loss.weights["force"]
+
+
+def test_tune_gains_steps_ratios_and_the_task_name_kept():
+    """tune_gains.steps_ratios: the fastest black-box method to the target over the gradient method, with and
+    without validation (None where none reached it). And run_task never rebinds its task ``name`` (a loop
+    variable of that name once sent the answers of runs whose gradient method reached the target to a folder
+    named after a results key)."""
+    import ast
+    import inspect
+
+    import tune_gains
+
+    res = dict(g=dict(steps_to_target=100, steps_to_target_with_val=125),
+               c=dict(steps_to_target=2400, steps_to_target_with_val=2500),
+               s=dict(steps_to_target=1200, steps_to_target_with_val=None), r=dict(steps_to_target=None,
+                                                                                   steps_to_target_with_val=None))
+    assert tune_gains.steps_ratios(res, "g", ["c", "s", "r"]) == dict(steps_ratio_best_baseline=12.0,
+                                                                      steps_ratio_best_baseline_with_val=20.0)
+    assert tune_gains.steps_ratios(res, "g", ["r"]) == dict(steps_ratio_best_baseline=None,
+                                                           steps_ratio_best_baseline_with_val=None)
+    tree = ast.parse(inspect.getsource(tune_gains.run_task))
+    stores = [n.lineno for n in ast.walk(tree) if isinstance(n, ast.Name) and n.id == "name"
+              and isinstance(n.ctx, ast.Store)]
+    assert stores == [], f"run_task rebinds 'name' (lines {stores} of the function)"
