@@ -73,12 +73,15 @@ def snapped(space, theta_vec, snap):
     return v, np.flatnonzero(lo | hi).tolist()
 
 
-def c_engine_scorer(task: str, n_envs: int, chunks: int, horizon: int, continuous_force: bool = False):
+def c_engine_scorer(task: str, n_envs: int, chunks: int, horizon: int, continuous_force: bool = False,
+                    seed0: int = 10_000):
     """``(space, score)`` for ``task``: its 14-gain space (tune_gains' base space, without building an MJX env) and
-    ``score(gains) -> float``, the mean tuning loss on MuJoCo's C engine over tune_gains' test envs (seeds
-    10 000 + i, ``chunks`` x ``n_envs``, ``horizon`` control steps). ``continuous_force``: the loss with its force
-    term swapped for the event-continuous one (:func:`impedax.tuning.with_continuous_force`, the task's default
-    fade), the surrogate that ``tune_gains.py --continuous-force`` differentiates."""
+    ``score(gains) -> float``, the mean tuning loss on MuJoCo's C engine over ``chunks`` x ``n_envs`` randomized
+    envs (keys ``seed0 + i``; the default 10 000 gives tune_gains' test envs), ``horizon`` control steps;
+    ``score.per_env(gains, policy=None)``: the ``(chunks * n_envs,)`` losses it averages, in a fixed env order
+    (paired comparisons), for any policy (default: the impedance law with ``gains``). ``continuous_force``: the loss with its force term swapped for the event-continuous one
+    (:func:`impedax.tuning.with_continuous_force`, the task's default fade), the surrogate that ``tune_gains.py
+    --continuous-force`` differentiates."""
     import jax
 
     from impedax import tuning
@@ -91,16 +94,20 @@ def c_engine_scorer(task: str, n_envs: int, chunks: int, horizon: int, continuou
     loss, space = e.loss(), e.gains_space()
     if continuous_force:
         loss = tuning.with_continuous_force(loss)
-    states = [env.reset(jax.random.PRNGKey(10_000 + i), n_envs) for i in range(chunks)]
+    states = [env.reset(jax.random.PRNGKey(seed0 + i), n_envs) for i in range(chunks)]
 
-    def score(gains):
+    def per_env(gains, policy=None):
         out = []
         for st in states:
-            _, traj, _ = rollout(env, st, params=gains, n_steps=horizon, record=loss.records, metrics=False)
-            out.append(np.atleast_1d(np.asarray(loss(traj, LossContext.of(env, st))[0])))
-        return float(np.mean(np.concatenate(out)))
+            kw = {} if policy is None else dict(policy=policy)
+            _, traj, _ = rollout(env, st, params=gains, n_steps=horizon, record=loss.records, metrics=False, **kw)
+            out.append(np.asarray(loss.per_env(traj, LossContext.of(env, st))[0], float).reshape(-1))
+        return np.concatenate(out)
 
-    score.loss = loss  # what it scores (the task's loss, or its surrogate)
+    def score(gains):
+        return float(np.mean(per_env(gains)))
+
+    score.loss, score.per_env = loss, per_env  # what it scores (the task's loss, or its surrogate)
     return space, score
 
 

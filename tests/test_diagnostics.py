@@ -252,3 +252,56 @@ def test_tune_gains_steps_ratios_and_the_task_name_kept():
     stores = [n.lineno for n in ast.walk(tree) if isinstance(n, ast.Name) and n.id == "name"
               and isinstance(n.ctx, ast.Store)]
     assert stores == [], f"run_task rebinds 'name' (lines {stores} of the function)"
+
+
+def test_rescore_paired_interval_covers_the_true_difference():
+    """experiments/rescore.paired: on per-env losses whose differences are N(mu, s^2), the 95 % interval of the
+    mean paired difference covers mu in about 95 % of independent draws (Monte Carlo), the relative difference is
+    against the second answer's mean, and identical losses give a zero-width interval at 0."""
+    from rescore import paired
+
+    rng = np.random.default_rng(3)
+    mu, s, n = 0.2, 1.5, 256
+    hits = []
+    for _ in range(400):
+        lb = 50 + rng.normal(size=n) * 10  # env-to-env spread far above the paired noise
+        q = paired(lb + mu + s * rng.normal(size=n), lb)
+        hits.append(q["ci95"][0] <= mu <= q["ci95"][1])
+        assert abs(q["se"] - s / np.sqrt(n)) < 0.25 * s / np.sqrt(n)
+    assert 0.92 <= np.mean(hits) <= 0.98, np.mean(hits)
+    same = paired(lb, lb)
+    assert same["mean_diff"] == 0 and same["ci95"] == [0.0, 0.0]
+    np.testing.assert_allclose(paired(lb + 1.0, lb)["rel"], 1.0 / np.mean(lb))
+
+
+def test_rescore_scores_answers_on_one_fresh_env_set(tmp_path):
+    """experiments/rescore.py on a synthetic run at toy size (C engine): the same gains twice differ by exactly
+    0 on every env; a changed gain gives a nonzero paired difference; the per-env losses average to the scorer's
+    mean, and the default policy equals the impedance policy passed explicitly."""
+    import rescore
+    from bound_gap import c_engine_scorer
+
+    from impedax import tuning
+    from impedax.sim import policies, tasks
+
+    task = "panda_track"
+    run = tmp_path / "run"
+    (run / task).mkdir(parents=True)
+    (run / "results.json").write_text(json.dumps({"tasks": {task: {"methods": {}}}}))
+    sp = tasks.get(task).gains_space()
+    g = sp.constrain(sp.init())
+    tuning.save_gains(run / task / "a_params.json", g)
+    tuning.save_gains(run / task / "b_params.json", g)
+    tuning.save_gains(run / task / "c_params.json", dataclasses.replace(g, stiffness=jnp.asarray(g.stiffness) * 0.3))
+    doc = rescore.main(["--answers", f"{run}:a", f"{run}:b", f"{run}:c", "--n-envs", "3", "--chunks", "2",
+                        "--horizon", "30", "--out", str(tmp_path / "out")])
+    assert doc["n_envs"] == 6 and [r["method"] for r in doc["answers"]] == ["a", "b", "c"]
+    assert doc["pairs"][0]["mean_diff"] == 0.0 and doc["pairs"][0]["se"] == 0.0
+    assert doc["pairs"][1]["mean_diff"] != 0.0
+    _, score = c_engine_scorer(task, 3, 2, 30, seed0=40_000)
+    per = score.per_env(g)
+    assert per.shape == (6,)
+    np.testing.assert_allclose(per.mean(), doc["answers"][0]["mean"], rtol=1e-12)
+    np.testing.assert_array_equal(per, score.per_env(g, policies.impedance_policy))
+    assert not np.allclose(per, c_engine_scorer(task, 3, 2, 30)[1].per_env(g))  # tune_gains' test envs differ
+    assert (tmp_path / "out" / "rescore.md").read_text().count("\n| ") >= 5
