@@ -5,7 +5,8 @@ Tasks: the tuning set-ups of the task registry (:mod:`impedax.sim.tasks`): ``pan
 damping/friction and initial configurations) and ``panda_wipe`` (the Panda with a wiping tool on the table,
 starting pressed on it, wiping along y at 0.1 m/s with a commanded -10 N).
 Parameterisations: ``gains`` (14 fixed gains), ``schedule`` (the 14 gains on K knots along the task,
-cubic B-spline in time), ``mlp`` (:func:`impedax.sim.mlp_variable_impedance`, 1 735 weights).
+cubic B-spline in time), ``mlp`` (:func:`impedax.sim.mlp_variable_impedance`, 1 735 weights), ``residual_mlp``
+(:func:`impedax.sim.residual_mlp_impedance`: the 14 gains and an MLP of 1 900 weights that scales them per step).
 """
 
 from __future__ import annotations
@@ -13,7 +14,7 @@ from __future__ import annotations
 import numpy as np
 
 TASKS = ("panda_track", "iiwa_track", "panda_wipe")
-PARAMS = ("gains", "schedule", "mlp")
+PARAMS = ("gains", "schedule", "mlp", "residual_mlp")
 
 
 def controller(robot, quick):
@@ -84,4 +85,8 @@ def parameterise(kind, base, horizon_s, knots=16, mlp_seed=0):
     if kind == "mlp":
         return tuning.Space(policies.init_mlp(jax.random.PRNGKey(mlp_seed)), tuning.Free()), \
             policies.mlp_variable_impedance
+    if kind == "residual_mlp":  # the base gains in their bounds, the weights free, the scale range fixed
+        init = policies.init_residual_mlp(jax.random.PRNGKey(mlp_seed), base.initial)
+        return tuning.Space(init, policies.ResidualMLP(base.transforms, tuning.Free(), tuning.Fixed())), \
+            policies.residual_mlp_impedance
     raise ValueError(f"unknown parameterisation {kind!r}; {PARAMS}")

@@ -262,6 +262,45 @@ def test_mlp_policy_has_over_1000_parameters_and_roundtrips(tmp_path):
         tuning.save_gains(tmp_path / "x.json", w, policy="nope")
 
 
+def test_residual_mlp_starts_at_its_base_and_scales_it_in_closed_form(tmp_path):
+    """residual_mlp_impedance on the C engine: at init (zero output layer) the closed loop is the base gains'
+    one; with a bias-only output layer ``c`` it is the loop of the constant gains ``base * exp(s tanh(c))``
+    (stiffness from outputs 0-5, damping factors, or the explicit damping where the base has it, from 6-11);
+    with random weights the recorded stiffness varies per step inside ``[base e^-s, base e^s]``; the file
+    names its policy and round-trips."""
+    from impedax.sim import ResidualMLP, init_residual_mlp, residual_mlp_impedance
+
+    env = Env(load_robot("panda"), task=Reach(), backend="mujoco")
+    st = env.reset(jax.random.PRNGKey(0), 2)
+    run = lambda pol, p, rec="tau": rollout(env, st, pol, p, 30, record=(rec,), metrics=False)[1][rec]  # noqa: E731
+    c = jnp.asarray(np.linspace(-1.5, 1.2, 12))
+    for base in (Gains.default(translational=400.0), Gains.of([400.0] * 3 + [40.0] * 3, [1.0] * 6, 10.0, 1.0,
+                                                             damping=[30.0] * 3 + [3.0] * 3)):
+        p = init_residual_mlp(jax.random.PRNGKey(1), base, max_log_scale=0.7)
+        assert isinstance(p, ResidualMLP) and tuning.Space(p.weights, tuning.Free()).size == 1900
+        np.testing.assert_allclose(run(residual_mlp_impedance, p), run(impedance_policy, base), rtol=1e-9, atol=1e-9)
+        w, _ = p.weights[-1]
+        biased = p.replace(weights=p.weights[:-1] + [(w, c)])
+        f = np.exp(0.7 * np.tanh(np.asarray(c)))
+        if base.damping is None:
+            scaled = Gains.of(np.asarray(base.stiffness) * f[:6], np.asarray(base.damping_factors) * f[6:], 10.0, 1.0)
+        else:
+            scaled = Gains.of(np.asarray(base.stiffness) * f[:6], base.damping_factors, 10.0, 1.0,
+                              damping=np.asarray(base.damping) * f[6:])
+        np.testing.assert_allclose(run(residual_mlp_impedance, biased), run(impedance_policy, scaled), rtol=1e-9,
+                                   atol=1e-9)
+    rng = np.random.default_rng(0)
+    wild = p.replace(weights=[(jnp.asarray(rng.normal(size=w.shape) * 3), jnp.asarray(rng.normal(size=b.shape)))
+                              for w, b in p.weights])
+    k = np.asarray(run(residual_mlp_impedance, wild, "stiffness"))  # (T, B, 6)
+    lo, hi = np.asarray(base.stiffness) * np.exp(-0.7), np.asarray(base.stiffness) * np.exp(0.7)
+    assert np.all(k >= lo - 1e-9) and np.all(k <= hi + 1e-9) and np.std(k[:, 0, 0]) > 1.0
+    pol, back, _ = tuning.load_policy(tuning.save_gains(tmp_path / "r.json", wild))
+    assert pol is residual_mlp_impedance and isinstance(back, ResidualMLP)
+    np.testing.assert_array_equal(back.weights[0][0], wild.weights[0][0])
+    np.testing.assert_array_equal(back.base.damping, base.damping)
+
+
 def test_cli_demo_and_evaluate_run_schedule_and_mlp_gains_files(tmp_path):
     """``impedax demo/evaluate --gains FILE`` run the policy the file names (C engine, tiny sizes)."""
     from impedax.cli import main

@@ -7,8 +7,9 @@ Layers (see docs/GUIDE.md, "Architecture"): :mod:`~impedax.sim.backend` (the phy
 """
 
 from impedax.sim.env import Env, ModelParams, PhysicsState, Randomization, SimState
-from impedax.sim.policies import (ForceGains, Gains, Observation, force_feedback_policy, gain_schedule_policy, impedance_policy, init_mlp,
-                                  mlp_variable_impedance, tracking_policy)
+from impedax.sim.policies import (ForceGains, Gains, Observation, ResidualMLP, force_feedback_policy, gain_schedule_policy,
+                                  impedance_policy, init_mlp, init_residual_mlp, mlp_variable_impedance,
+                                  residual_mlp_impedance, tracking_policy)
 from impedax.sim.rollout import RECORDABLE, command_policy, evaluate, rollout, rollout_pieces, step, summarize
 from impedax.sim.windows import rollout_windows
 from impedax.sim.tool import wiping_robot
@@ -17,7 +18,8 @@ from impedax.sim.tasks import TASKS, Circle, Hold, JointTrajectory, Reach, Refer
 
 __all__ = [
     "Env", "SimState", "ModelParams", "PhysicsState", "Randomization", "Gains", "Observation", "impedance_policy",
-    "tracking_policy", "gain_schedule_policy", "init_mlp", "mlp_variable_impedance", "rollout", "rollout_pieces",
+    "tracking_policy", "gain_schedule_policy", "init_mlp", "mlp_variable_impedance", "ResidualMLP",
+    "init_residual_mlp", "residual_mlp_impedance", "rollout", "rollout_pieces",
     "evaluate", "step", "command_policy", "summarize", "RECORDABLE", "rollout_windows", "ForceGains",
     "force_feedback_policy",
     "wiping_robot", "tasks", "Task", "Hold", "Reach", "Circle", "Teach", "JointTrajectory", "Wipe", "TrackTargets",

@@ -164,19 +164,32 @@ def init_mlp(key, sizes=(13, 32, 32, 7)):
     return params
 
 
-def mlp_variable_impedance(obs: Observation, params, key=None, k_min=50.0, k_max=1500.0, f_max=20.0) -> Command:
-    """A learned variable-impedance policy: an MLP maps (pose error, twist, contact force) to translational
-    stiffness (3, in [k_min, k_max] N/m) and a feed-forward force (3, |f| <= f_max N) added to the reference
-    wrench; rotational stiffness stays at 50 Nm/rad. ``params`` from :func:`init_mlp`."""
+def _mlp_features(obs: Observation):
+    """(A, 13) MLP input per arm: position error [0.1 m], end-effector twist [m/s, rad/s] (root frame), contact
+    normal force [10 N], zero-padded."""
     m, ref = obs.measurement, obs.reference
     err = m.position - ref.position
     twist = jnp.einsum("aij,aj->ai", m.jacobian, m.dq)
     x = jnp.concatenate([err * 10.0, twist, obs.contact_force[:, None] / 10.0], -1)  # (A, 7)
-    x = jnp.concatenate([x, jnp.zeros(x.shape[:-1] + (13 - x.shape[-1],))], -1)
-    for i, (w, b) in enumerate(params):
+    return jnp.concatenate([x, jnp.zeros(x.shape[:-1] + (13 - x.shape[-1],))], -1)
+
+
+def _mlp_forward(weights, x):
+    """A tanh MLP: ``weights`` a sequence of ``(w, b)`` layers, linear output."""
+    for i, (w, b) in enumerate(weights):
         x = x @ w + b
-        if i < len(params) - 1:
+        if i < len(weights) - 1:
             x = jnp.tanh(x)
+    return x
+
+
+def mlp_variable_impedance(obs: Observation, params, key=None, k_min=50.0, k_max=1500.0, f_max=20.0) -> Command:
+    """A learned variable-impedance policy: an MLP maps (pose error, twist, contact force) to translational
+    stiffness (3, in [k_min, k_max] N/m) and a feed-forward force (3, |f| <= f_max N) added to the reference
+    wrench; rotational stiffness stays at 50 Nm/rad. ``params`` from :func:`init_mlp`. It cannot represent
+    gains outside those ranges; :func:`residual_mlp_impedance` varies any :class:`Gains` instead."""
+    m, ref = obs.measurement, obs.reference
+    x = _mlp_forward(params, _mlp_features(obs))
     k_t = k_min + (k_max - k_min) * jax.nn.sigmoid(x[:, :3] + 0.5)
     f = f_max * jnp.tanh(x[:, 3:6])
     a = k_t.shape[0]
@@ -184,6 +197,49 @@ def mlp_variable_impedance(obs: Observation, params, key=None, k_min=50.0, k_max
     gains = Gains(stiffness, jnp.ones(6), jnp.asarray(10.0), jnp.asarray(1.0))
     cmd = impedance_policy(obs, gains, key)
     return cmd.replace(stiffness=stiffness, wrench=ref.wrench + jnp.concatenate([f, jnp.zeros((a, 3))], -1))
+
+
+@pytree_dataclass
+class ResidualMLP:
+    """Variable impedance around constant gains: an MLP of the observation scales the base gains per step.
+
+    Attributes:
+      base: the :class:`Gains` the policy varies (tuned with the weights, in its own bounds).
+      weights: ``[(w, b), ...]`` tanh MLP 13 -> ... -> 12 (see :func:`residual_mlp_impedance`).
+      max_log_scale: () [-]; each of the 12 outputs scales its gain by ``exp(max_log_scale * tanh(out))``,
+        within ``[e^-s, e^s]`` of the base (``e^1 = 2.7x`` by default).
+    """
+
+    base: Gains
+    weights: list
+    max_log_scale: Array
+
+
+def init_residual_mlp(key, base: Gains, hidden=(32, 32), max_log_scale=1.0) -> ResidualMLP:
+    """A :class:`ResidualMLP` that starts at ``base`` exactly: hidden layers drawn like :func:`init_mlp`, the
+    output layer zero (its gradient is not: the hidden features are nonzero)."""
+    sizes = (13, *hidden, 12)
+    weights = init_mlp(key, sizes)
+    w, b = weights[-1]
+    weights[-1] = (jnp.zeros_like(w), jnp.zeros_like(b))
+    return ResidualMLP(jax.tree_util.tree_map(_strong, base), weights, _strong(max_log_scale))
+
+
+def residual_mlp_impedance(obs: Observation, params: ResidualMLP, key=None) -> Command:
+    """:func:`impedance_policy` with per-arm, per-step gains ``base * exp(s * tanh(MLP(obs)))``: outputs 0-5
+    scale the stiffness (translational [N/m], rotational [Nm/rad]), outputs 6-11 the damping (the explicit
+    ``base.damping`` [Ns/m, Nms/rad] where the base has it, else the damping factors). Inputs as
+    :func:`mlp_variable_impedance`'s (position error, twist, contact force). The nullspace gains stay the base's.
+    At zero output weights the command equals the base gains' exactly."""
+    base, s = params.base, params.max_log_scale
+    scale = jnp.exp(s * jnp.tanh(_mlp_forward(params.weights, _mlp_features(obs))))  # (A, 12)
+    k = base.stiffness * scale[:, :6]
+    if base.damping is None:
+        gains = Gains(k, base.damping_factors * scale[:, 6:], base.nullspace_stiffness, base.nullspace_damping_factor)
+    else:
+        gains = Gains(k, base.damping_factors, base.nullspace_stiffness, base.nullspace_damping_factor,
+                      base.damping * scale[:, 6:])
+    return impedance_policy(obs, gains, key)
 
 
 def tracking_policy(obs: Observation, gains: Gains, key=None, inertia: bool = True) -> Command:

@@ -30,23 +30,24 @@ import numpy as np
 import impedax as ix
 from impedax.filters import FilterParams
 from impedax.sim import policies as _pol
-from impedax.sim.policies import ForceGains, Gains, GainSchedule
+from impedax.sim.policies import ForceGains, Gains, GainSchedule, ResidualMLP
 from impedax.tuning.objective import WithFilters
 
 FORMAT = "impedax.tuned/1"
 _TYPES = {"Gains": Gains, "GainSchedule": GainSchedule, "ForceGains": ForceGains, "FilterParams": FilterParams,
-          "WithFilters": WithFilters, "Command": ix.Command}
+          "WithFilters": WithFilters, "Command": ix.Command, "ResidualMLP": ResidualMLP}
 
 #: Policies a gains file can name: ``(observation, params, key) -> Command``.
 POLICIES = {"impedance": _pol.impedance_policy, "schedule": _pol.schedule_policy,
-            "mlp": _pol.mlp_variable_impedance, "force_feedback": _pol.force_feedback_policy,
-            "tracking": _pol.tracking_policy}
+            "mlp": _pol.mlp_variable_impedance, "residual_mlp": _pol.residual_mlp_impedance,
+            "force_feedback": _pol.force_feedback_policy, "tracking": _pol.tracking_policy}
 
 
 def default_policy_name(params) -> Optional[str]:
     """The policy of a parameter pytree by its type (``None``: the type does not say, e.g. MLP weights)."""
     p = params.policy if isinstance(params, WithFilters) else params
-    return {Gains: "impedance", GainSchedule: "schedule", ForceGains: "force_feedback"}.get(type(p))
+    return {Gains: "impedance", GainSchedule: "schedule", ForceGains: "force_feedback",
+            ResidualMLP: "residual_mlp"}.get(type(p))
 
 
 def params_to_json(p) -> Any:
