@@ -318,6 +318,12 @@ def test_cli_demo_and_evaluate_run_schedule_and_mlp_gains_files(tmp_path):
     assert main(["demo", "--gains", str(fm), "--out", str(tmp_path / "d")] + common) == 0
     assert json.loads((tmp_path / "d" / "metrics.json").read_text())["gains"]["n_params"] >= 1000
     assert main(["demo", "--gains", str(fm), "--stiffness", "100", "10", "--out", str(tmp_path / "x")] + common) == 2
+    from impedax.sim import init_residual_mlp
+
+    fr = tuning.save_gains(tmp_path / "rmlp.json", init_residual_mlp(jax.random.PRNGKey(0), Gains.default()))
+    assert main(["evaluate", "--gains", str(fr), "--out", str(tmp_path / "r")] + common) == 0
+    g = json.loads((tmp_path / "r" / "metrics.json").read_text())["runs"]["gains"]["gains"]
+    assert g["policy_params"] == "ResidualMLP" and g["n_params"] >= 1900
 
 
 # ------------------------------------------------------------------------------------------ loop logic
