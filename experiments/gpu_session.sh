@@ -118,6 +118,10 @@ want tiiwa_track && part tiiwa_track ${TS:-330} tune_gains.py --tasks iiwa_track
 # tiiwa_track / tproj_track with --truncate 0, validated once (every method), the first GPU check at 1 024 test envs
 want tfull_iiwa && part tfull_iiwa ${TS:-330} tune_gains.py --tasks iiwa_track --params gains $X14 --truncate 0 --grad-envs ${TF_E:-64} --grad-iters ${TF_IT:-45} --val-every ${TF_V:-0} --dynamics-grad tree --methods ${XP_M:-default,adam_proj,cmaes}
 want tfull_track && part tfull_track ${TS:-330} tune_gains.py --tasks panda_track --params gains $X14 --truncate 0 --grad-envs ${TF_E:-64} --grad-iters ${TF_IT:-45} --val-every ${TF_V:-0} --dynamics-grad tree --methods ${XP_M:-default,adam_proj,cmaes}
+# session 21 (CPU, results/cpu/s{iiwa,panda}_rmlp_*): the residual MLP (1 914 parameters) beat Sep-CMA-ES with 25x on both
+# free-space tasks; trmlp_iiwa / trmlp_track: the same at 64 envs per step, 1 024 test envs, Sep-CMA-ES with 25x (RM_BB)
+want trmlp_iiwa && part trmlp_iiwa ${TS:-330} tune_gains.py --tasks iiwa_track --params residual_mlp $X14 --truncate 0 --grad-envs ${TF_E:-64} --grad-iters ${TF_IT:-45} --val-every ${TF_V:-0} --dynamics-grad tree --sigma 0.3 --box 1.0 --bb-budget-env-steps ${RM_BB:-21600000} --methods ${RM_M:-default,adam_proj,sep_cmaes}
+want trmlp_track && part trmlp_track ${TS:-330} tune_gains.py --tasks panda_track --params residual_mlp $X14 --truncate 0 --grad-envs ${TF_E:-64} --grad-iters ${TF_IT:-45} --val-every ${TF_V:-0} --dynamics-grad tree --sigma 0.3 --box 1.0 --bb-budget-env-steps ${RM_BB:-21600000} --methods ${RM_M:-default,adam_proj,sep_cmaes}
 # session 12: iiwa_track's projected Adam stalled on a plateau (gain_slice.py): K = 4 projected learners from spread starts,
 # 16 envs each (the same env-steps per iteration as one learner of 64), against CMA-ES
 # session 16 (CPU, results/cpu/siiwa_many16_eq*): 16 learners x 1 env from spread starts (3.0) tie CMA-ES's best
