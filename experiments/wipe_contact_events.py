@@ -1,6 +1,7 @@
 """Where do the wipe loss's jumps come from? Lift-offs of the pad, counted on MuJoCo's C engine.
 
-Part 1, for each tuned answer (``--answers run:method ...``, tune_gains.py output folders): on tune_gains'
+Part 1, for each tuned answer (``--answers run:method ...``, tune_gains.py output folders; run with the policy its file
+names: constant gains, a schedule, a residual MLP): on tune_gains'
 first ``--n-envs`` test envs (seed 10 000), how often the pad leaves the table after its first contact (the
 contact force falls to zero), for how many control steps, and when the first lift-off starts; at each lift-off,
 the contact force of the last step in contact and the tool tip's depth there (``tuning.losses.tip_depth``: the
@@ -70,12 +71,16 @@ def main(argv=None):
     space, loss = e.gains_space(), e.loss()
     rec = tuple(sorted(set(loss.records) | {"contact_force", "position", "orientation"}))
 
-    def load(spec):
+    def load_any(spec):  # (policy, params): constant gains, a schedule, an MLP
         run, _, method = spec.rpartition(":")
-        return tuning.load_gains(Path(run) / "panda_wipe" / f"{method}_params.json")
+        return tuning.load_policy(Path(run) / "panda_wipe" / f"{method}_params.json")[:2]
 
-    def simulate(gains, states):
-        _, traj, _ = rollout(env, states, params=gains, n_steps=a.horizon, record=rec, metrics=False)
+    def load(spec):  # constant gains (the scan moves one of them)
+        return load_any(spec)[1]
+
+    def simulate(gains, states, policy=None):
+        kw = {} if policy is None else dict(policy=policy)
+        _, traj, _ = rollout(env, states, params=gains, n_steps=a.horizon, record=rec, metrics=False, **kw)
         ctx = LossContext.of(env, states)
         terms = loss(traj, ctx)[1]
         return (np.asarray(traj["contact_force"])[:, :, 0], {k: np.asarray(v, float) for k, v in terms.items()},
@@ -85,7 +90,8 @@ def main(argv=None):
     out = dict(args=vars(a), answers={})
     test = env.reset(jax.random.PRNGKey(10_000), a.n_envs)
     for spec in a.answers:
-        force, terms, depth = simulate(load(spec), test)
+        policy, params = load_any(spec)
+        force, terms, depth = simulate(params, test, policy)
         lifts, off, first = contact_events(force)
         row = dict(envs_with_lift_off=float(np.mean(lifts > 0)), lift_offs_per_env=float(lifts.mean()),
                    off_contact_steps_per_env=float(off.mean()), first_lift_off_step_median=(
