@@ -305,3 +305,32 @@ def test_rescore_scores_answers_on_one_fresh_env_set(tmp_path):
     np.testing.assert_array_equal(per, score.per_env(g, policies.impedance_policy))
     assert not np.allclose(per, c_engine_scorer(task, 3, 2, 30)[1].per_env(g))  # tune_gains' test envs differ
     assert (tmp_path / "out" / "rescore.md").read_text().count("\n| ") >= 5
+
+
+def test_wipe_contact_events_runs_each_files_policy(tmp_path):
+    """experiments/wipe_contact_events.py part 1 runs the policy a file names: a residual MLP at init (zero output
+    layer) reproduces its base gains' loss terms (to float32 rounding), and a bias-only output layer
+    that halves the stiffness along the wipe changes them (C engine, toy size)."""
+    import jax
+    import wipe_contact_events
+
+    from impedax import tuning
+    from impedax.sim import init_residual_mlp, tasks
+
+    run = tmp_path / "run"
+    (run / "panda_wipe").mkdir(parents=True)
+    sp = tasks.get("panda_wipe").gains_space()
+    g = sp.constrain(sp.init())
+    tuning.save_gains(run / "panda_wipe" / "base_params.json", g)
+    r = init_residual_mlp(jax.random.PRNGKey(0), g)
+    tuning.save_gains(run / "panda_wipe" / "rmlp_params.json", r)
+    w, b = r.weights[-1]
+    c = jnp.zeros(12).at[1].set(-np.arctanh(np.log(2.0)))  # y (wiping direction) stiffness x 1/2
+    tuning.save_gains(run / "panda_wipe" / "soft_params.json", r.replace(weights=r.weights[:-1] + [(w, c)]))
+    out = wipe_contact_events.main(["--answers", f"{run}:base", f"{run}:rmlp", f"{run}:soft", "--n-envs", "2",
+                                    "--horizon", "40", "--out", str(tmp_path / "out")])
+    rows = [out["answers"][f"{run}:{m}"] for m in ("base", "rmlp", "soft")]
+    keys = sorted(rows[0]["loss_terms"])
+    terms = [np.array([r["loss_terms"][k] for k in keys]) for r in rows]
+    np.testing.assert_allclose(terms[1], terms[0], rtol=1e-5)  # float32 controller: rounding only
+    assert not np.allclose(terms[2], terms[0], rtol=1e-3)
