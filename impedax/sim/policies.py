@@ -188,7 +188,7 @@ def mlp_variable_impedance(obs: Observation, params, key=None, k_min=50.0, k_max
     stiffness (3, in [k_min, k_max] N/m) and a feed-forward force (3, |f| <= f_max N) added to the reference
     wrench; rotational stiffness stays at 50 Nm/rad. ``params`` from :func:`init_mlp`. It cannot represent
     gains outside those ranges; :func:`residual_mlp_impedance` varies any :class:`Gains` instead."""
-    m, ref = obs.measurement, obs.reference
+    ref = obs.reference
     x = _mlp_forward(params, _mlp_features(obs))
     k_t = k_min + (k_max - k_min) * jax.nn.sigmoid(x[:, :3] + 0.5)
     f = f_max * jnp.tanh(x[:, 3:6])
