@@ -47,8 +47,7 @@ def open_run(a):
     run = Path(a.run)
     res = json.loads((run / "results.json").read_text())
     task = a.task or next(iter(res["tasks"]))
-    return (run, res, task) + c_engine_scorer(task, a.n_envs, a.chunks, a.horizon,
-                                              continuous_force=getattr(a, "continuous_force", False))
+    return (run, res, task) + c_engine_scorer(task, a.n_envs, a.chunks, a.horizon, continuous_force=a.continuous_force)
 
 
 def parse(argv=None):

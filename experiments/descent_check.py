@@ -90,10 +90,8 @@ def main(argv=None):
     state = env.reset(jax.random.PRNGKey(a.seed), a.n_envs)
     x0 = jnp.asarray(space.ravel(space.unconstrain(tuning.load_gains(a.answer)) if a.answer else space.init()),
                      jnp.float32)
-    nominal = tuning.wiping_loss()
     T, S = a.horizon, np.asarray(a.steps)
-    value_nom, _ = _prefix_losses(env, space, nominal, policies.impedance_policy, T, [T], None, False)
-    pop_nom = codegen.jit(jax.vmap(value_nom, in_axes=(0, None)))
+    pop_nom = None  # the nominal loss's values, compiled only for a variant that differentiates another loss
     res = dict(args=vars(a), device=str(jax.devices()[0]), n_params=int(x0.size), variants={})
     for var in a.variants:
         vloss = tuning.wiping_loss(continuous=var == "tree_continuous")
@@ -104,7 +102,15 @@ def main(argv=None):
         grad_s = time.perf_counter() - t0
         pop = codegen.jit(jax.vmap(value, in_axes=(0, None)))
         chk = taylor_check(lambda c: np.asarray(pop(jnp.asarray(c, jnp.float32), state))[:, 0], g, x0, S)
-        ln = np.asarray(pop_nom(jnp.asarray(chk.pop("cands"), jnp.float32), state), float)[:, 0]
+        cands = chk.pop("cands")
+        if var == "tree":  # the differentiated loss is the nominal one
+            ln = np.array([chk["loss0"]] + chk["loss"])
+        else:
+            if pop_nom is None:
+                value_nom, _ = _prefix_losses(env, space, tuning.wiping_loss(), policies.impedance_policy, T, [T],
+                                              None, False)
+                pop_nom = codegen.jit(jax.vmap(value_nom, in_axes=(0, None)))
+            ln = np.asarray(pop_nom(jnp.asarray(cands, jnp.float32), state), float)[:, 0]
         row = dict(chk, finite=bool(np.all(np.isfinite(g))), grad_s=grad_s, steps=list(S), nominal0=float(ln[0]),
                    nominal_change=(ln[1:] - ln[0]).tolist())
         res["variants"][var] = row

@@ -17,20 +17,33 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
 
 
-def test_gain_slice_moves_and_names_the_differing_gain(tmp_path):
-    import gain_slice
-
-    from impedax import tuning
+def _start_gains(task):
+    """The task's start gains (its gains space's initial point)."""
     from impedax.sim import tasks
 
-    task = "panda_track"
+    sp = tasks.get(task).gains_space()
+    return sp.constrain(sp.init())
+
+
+def _run_folder(tmp_path, task, answers):
+    """A synthetic tune_gains.py output folder: results.json naming ``task`` and ``<task>/<method>_params.json``
+    for each ``method: params`` of ``answers``."""
+    from impedax import tuning
+
     run = tmp_path / "run"
     (run / task).mkdir(parents=True)
     (run / "results.json").write_text(json.dumps({"tasks": {task: {"methods": {}}}}))
-    g = tasks.get(task).gains_space().constrain(tasks.get(task).gains_space().init())
+    for method, params in answers.items():
+        tuning.save_gains(run / task / f"{method}_params.json", params)
+    return run
+
+
+def test_gain_slice_moves_and_names_the_differing_gain(tmp_path):
+    import gain_slice
+
+    g = _start_gains("panda_track")
     gC = dataclasses.replace(g, stiffness=jnp.asarray(g.stiffness).at[3].set(400.0))
-    tuning.save_gains(run / task / "adam_proj_params.json", g)
-    tuning.save_gains(run / task / "cmaes_params.json", gC)
+    run = _run_folder(tmp_path, "panda_track", dict(adam_proj=g, cmaes=gC))
     doc = gain_slice.main(["--run", str(run), "--n-envs", "2", "--horizon", "40", "--points", "3",
                            "--element-points", "2", "--out", str(tmp_path / "out")])
     assert [m["element"] for m in doc["single_moves"]] == ["stiffness[3]"]
@@ -281,18 +294,11 @@ def test_rescore_scores_answers_on_one_fresh_env_set(tmp_path):
     import rescore
     from bound_gap import c_engine_scorer
 
-    from impedax import tuning
-    from impedax.sim import policies, tasks
+    from impedax.sim import policies
 
     task = "panda_track"
-    run = tmp_path / "run"
-    (run / task).mkdir(parents=True)
-    (run / "results.json").write_text(json.dumps({"tasks": {task: {"methods": {}}}}))
-    sp = tasks.get(task).gains_space()
-    g = sp.constrain(sp.init())
-    tuning.save_gains(run / task / "a_params.json", g)
-    tuning.save_gains(run / task / "b_params.json", g)
-    tuning.save_gains(run / task / "c_params.json", dataclasses.replace(g, stiffness=jnp.asarray(g.stiffness) * 0.3))
+    g = _start_gains(task)
+    run = _run_folder(tmp_path, task, dict(a=g, b=g, c=dataclasses.replace(g, stiffness=jnp.asarray(g.stiffness) * 0.3)))
     doc = rescore.main(["--answers", f"{run}:a", f"{run}:b", f"{run}:c", "--n-envs", "3", "--chunks", "2",
                         "--horizon", "30", "--out", str(tmp_path / "out")])
     assert doc["n_envs"] == 6 and [r["method"] for r in doc["answers"]] == ["a", "b", "c"]
@@ -314,19 +320,13 @@ def test_wipe_contact_events_runs_each_files_policy(tmp_path):
     import jax
     import wipe_contact_events
 
-    from impedax import tuning
-    from impedax.sim import init_residual_mlp, tasks
+    from impedax.sim import init_residual_mlp
 
-    run = tmp_path / "run"
-    (run / "panda_wipe").mkdir(parents=True)
-    sp = tasks.get("panda_wipe").gains_space()
-    g = sp.constrain(sp.init())
-    tuning.save_gains(run / "panda_wipe" / "base_params.json", g)
+    g = _start_gains("panda_wipe")
     r = init_residual_mlp(jax.random.PRNGKey(0), g)
-    tuning.save_gains(run / "panda_wipe" / "rmlp_params.json", r)
     w, b = r.weights[-1]
     c = jnp.zeros(12).at[1].set(-np.arctanh(np.log(2.0)))  # y (wiping direction) stiffness x 1/2
-    tuning.save_gains(run / "panda_wipe" / "soft_params.json", r.replace(weights=r.weights[:-1] + [(w, c)]))
+    run = _run_folder(tmp_path, "panda_wipe", dict(base=g, rmlp=r, soft=r.replace(weights=r.weights[:-1] + [(w, c)])))
     out = wipe_contact_events.main(["--answers", f"{run}:base", f"{run}:rmlp", f"{run}:soft", "--n-envs", "2",
                                     "--horizon", "40", "--out", str(tmp_path / "out")])
     rows = [out["answers"][f"{run}:{m}"] for m in ("base", "rmlp", "soft")]
