@@ -20,14 +20,14 @@ if os.environ.get("IMPEDAX_TEST_XLA_DEFAULT") != "1":
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # tests/reference_impl.py and helpers
 
 # The test files, longest first (file totals of `--durations=0` of the whole suite with the options above, 2-core
-# AMD EPYC development CPU, 2026-12-17 (session 14; 403 s wall): sim 153 s, tuning 105, notebooks 85, controller 65,
-# constraint_grad 63, tree_grad 54, cli 47, kernels 37, distributed 36, kinematics 24, measure 22; the rest < 13
-# each): with `-n 2 --dist loadfile` the workers take whole files from this queue, long ones first, short ones
-# filling the gaps at the end (xdist's default queues by number of tests: the few-test, long notebooks and
+# AMD EPYC development CPU, 2026-12-18 (session 22; 497 s wall): sim 167 s, tuning 128, notebooks 94, diagnostics 91,
+# constraint_grad 65, cli 64, controller 64, tree_grad 60, kernels 41, distributed 36, measure 24, kinematics 23; the
+# rest < 17 each): with `-n 2 --dist loadfile` the workers take whole files from this queue, long ones first, short
+# ones filling the gaps at the end (xdist's default queues by number of tests: the few-test, long notebooks and
 # distributed files came late). Files not listed keep their order.
-LONGEST_FIRST = ["test_sim.py", "test_tuning.py", "test_notebooks.py", "test_controller.py", "test_constraint_grad.py",
-                 "test_tree_grad.py", "test_cli.py", "test_kernels.py", "test_distributed.py", "test_kinematics.py",
-                 "test_measure.py"]
+LONGEST_FIRST = ["test_sim.py", "test_tuning.py", "test_notebooks.py", "test_diagnostics.py", "test_constraint_grad.py",
+                 "test_cli.py", "test_controller.py", "test_tree_grad.py", "test_kernels.py", "test_distributed.py",
+                 "test_measure.py", "test_kinematics.py"]
 
 
 def pytest_configure(config):
