@@ -28,7 +28,8 @@ Cases (float32, batch ``--batch``):
 ``--impl legacy`` runs the same cases with the linear algebra of commit 922ba4b (``J @ J.T`` and matrix-vector
 ``dot`` s around the unrolled Cholesky, autodiff through the factorization; the controller's ``jac @ dq``),
 patched into ``impedax.nullspace`` and ``impedax.controller`` for the run: before/after side by side. ``--time`` also times each case in a
-``lax.scan`` of ``--steps`` steps (us per step; meaningful on a GPU).
+``lax.scan`` of ``--steps`` steps (us per step; meaningful on a GPU); ``--unroll 1,8`` times it again with 8 steps
+per loop iteration (``lax.scan(unroll=8)``), which separates the loop's own per-iteration launch cost from the step's.
 
     python experiments/bench_kernels.py --out results/kernels
     python experiments/bench_kernels.py --impl current,legacy --time --batches 1,1024,4096 --out ...   # GPU
@@ -366,13 +367,13 @@ def build_case(case: str, batch: int):
             tau, s, _ = ix.step(config, s, m, c)
             return tau, s
 
-        def scan(steps):
+        def scan(steps, unroll=1):
             def run(s, m, c):
                 def body(carry, k):
                     s, dq = carry
                     tau, s, _ = ix.step(config, s, m.replace(dq=dq, jacobian=m.jacobian * (1.0 + 1e-6 * k)), c)
                     return (s, 0.999 * dq + 1e-4 * tau), None
-                return jax.lax.scan(body, (s, m.dq), jnp.arange(steps, dtype=jnp.float32))[0]
+                return jax.lax.scan(body, (s, m.dq), jnp.arange(steps, dtype=jnp.float32), unroll=unroll)[0]
             return run
         return f, (s, m, c), scan
     rng = np.random.default_rng(0)
@@ -385,12 +386,12 @@ def build_case(case: str, batch: int):
 
     f = proj if kind == "projector" else jax.grad(lambda J, t0: jnp.sum(proj(J, t0) ** 2), argnums=(0, 1))
 
-    def scan(steps):
+    def scan(steps, unroll=1):
         def run(J, t0):
             def body(t, k):
                 out = f(J * (1.0 + 1e-6 * k), t)
                 return 0.999 * t + 1e-4 * (out if kind == "projector" else out[1]), None
-            return jax.lax.scan(body, t0, jnp.arange(steps, dtype=jnp.float32))[0]
+            return jax.lax.scan(body, t0, jnp.arange(steps, dtype=jnp.float32), unroll=unroll)[0]
         return run
     return f, (J, t0), scan
 
@@ -436,13 +437,13 @@ def _tree_period_case(batch: int):
 
     f = jax.grad(loss, argnums=(0, 1, 2))
 
-    def scan(steps):
+    def scan(steps, unroll=1):
         def run(k, q, v, *values):
             def body(carry, _):
                 q, v = carry
                 _, gq, gv = f(k, q, v, *values)
                 return (q - 1e-6 * gq, v - 1e-6 * gv), None
-            return jax.lax.scan(body, (q, v), None, length=steps)[0]
+            return jax.lax.scan(body, (q, v), None, length=steps, unroll=unroll)[0]
         return run
     return f, (jnp.float32(50.0), q, v, raw_v, meas_v, next_v), scan
 
@@ -460,7 +461,9 @@ def _mjx_case(batch: int):
     def f(st):
         return sim.rollout(env, st, n_steps=1, record=(), metrics=False, jit=False)[0]
 
-    def scan(steps):
+    def scan(steps, unroll=1):
+        if unroll != 1:
+            raise ValueError("mjx-step: sim.rollout's scan is not unrolled (--unroll 1 only)")
         return lambda st: sim.rollout(env, st, n_steps=steps, record=(), metrics=False, jit=False)[0]
     return f, (state,), scan
 
@@ -470,8 +473,9 @@ def _mjx_case(batch: int):
 CPU_DEFAULT_OPTIONS = {"xla_backend_optimization_level": 3, "xla_cpu_use_fusion_emitters": True}
 
 
-def measure(case: str, batch: int, impl: str = "current", time_steps: int = 0) -> dict:
-    """Counts (and, with ``time_steps``, us per step in a scan) of one case."""
+def measure(case: str, batch: int, impl: str = "current", time_steps: int = 0, unroll: int = 1) -> dict:
+    """Counts (and, with ``time_steps``, us per step in a scan of ``unroll`` steps per loop iteration) of one
+    case."""
     import jax
 
     options = CPU_DEFAULT_OPTIONS if jax.default_backend() == "cpu" else None
@@ -480,9 +484,9 @@ def measure(case: str, batch: int, impl: str = "current", time_steps: int = 0) -
         compiled = jax.jit(f).lower(*args).compile(options)
         row = dict(case=case, impl=impl, batch=batch, **count_kernels(compiled.as_text()))
         if time_steps:
-            run = jax.jit(scan(time_steps)).lower(*args).compile(options)
+            run = jax.jit(scan(time_steps, unroll)).lower(*args).compile(options)
             t = bc.timeit(lambda: run(*args), repeat=5, min_time=0.3, sync=bc.block)
-            row.update(scan_steps=time_steps, scan_us_per_step=t * 1e6 / time_steps)
+            row.update(scan_steps=time_steps, unroll=unroll, scan_us_per_step=t * 1e6 / time_steps)
     return row
 
 
@@ -495,20 +499,27 @@ def main():
     p.add_argument("--batches", default="64", help="comma-separated batch sizes (default 64)")
     p.add_argument("--time", action="store_true", help="also time each case in a lax.scan")
     p.add_argument("--steps", type=int, default=None, help="scan length for --time (default 1000; mjx 100)")
+    p.add_argument("--unroll", default="1",
+                   help="--time: comma-separated scan unroll factors (steps per loop iteration), e.g. 1,8: how much "
+                        "of the per-step time is the loop's own per-iteration overhead")
     a = p.parse_args()
+    unrolls = [int(u) for u in a.unroll.split(",") if u]
+    if not unrolls or any(u < 1 for u in unrolls) or (unrolls != [1] and not a.time):
+        p.error(f"--unroll: factors >= 1, and other than 1 only with --time; got {a.unroll!r}")
     cases = [c for c in a.cases.split(",") if c] + (["mjx-step"] if a.mjx else [])
     info = bc.machine_info()
     rows = []
     cols = ["case", "impl", "batch", "kernels", "fusions", "library_calls", "while_loops", "conditionals",
-            "other_unfused"] + (["scan_us_per_step"] if a.time else [])
+            "other_unfused"] + (["unroll", "scan_us_per_step"] if a.time else [])
     for case in cases:
         for B in (int(x) for x in a.batches.split(",")):
             for impl in a.impl.split(","):
                 steps = (a.steps or (100 if case == "mjx-step" else 1000)) if a.time else 0
-                row = measure(case, B, impl, steps)
-                rows.append(row)
-                print(bc.table([row], cols), flush=True)
-                bc.write_json(a.out, "kernels_partial", dict(machine=info, rows=rows, partial=True), quiet=True)
+                for u in unrolls if case != "mjx-step" else [1]:
+                    row = measure(case, B, impl, steps, u)
+                    rows.append(row)
+                    print(bc.table([row], cols), flush=True)
+                    bc.write_json(a.out, "kernels_partial", dict(machine=info, rows=rows, partial=True), quiet=True)
     title = f"kernels of one compiled step, float32, {info['device_kind']} ({info['backend']}), jax {info['jax']}"
     print(bc.table(rows, cols, title))
     bc.write_json(a.out, "kernels", dict(machine=info, rows=rows))

@@ -22,11 +22,12 @@ want tune && part tune ${TUNE_S:-215} tune_gains.py ${TUNE_ARGS:---tasks panda_t
 want gradients && part gradients 60 bench_gradients.py --horizons 100 --batches 1024
 want distributed && part distributed 30 bench_distributed.py --batch-per-device 8192 --steps 100
 # issue 14 (PARTS="gradients_opts kernels closed_loop gradients_tune", <= 9 min): gradient options side by side
-# (REMAT/SOLVER_GRAD/PHYSICS; the first is the baseline), kernel counts and step times of 922ba4b's projectors
-# ("legacy") vs the current ones, the MJX closed loop, and the tuning size with the best option
+# (REMAT/SOLVER_GRAD/PHYSICS; the first is the baseline), kernel counts and step times of the current projectors
+# (K_IMPL=current,legacy adds 922ba4b's; H200 session 4: the same) in a scan of 1 and of 8 steps per loop iteration
+# (K_UNROLL: the loop's own per-iteration cost), the MJX closed loop, and the tuning size with the best option
 GV=${GV:-off/full/default,step/full/default,solver/straight_through/default,every:10/full/default,off/full/no-constraints}
 want gradients_opts && part gradients_opts ${GO_S:-250} bench_gradients.py --horizons 100 --batches 1024 --repeat 3 --variants $GV
-want kernels && part kernels ${K_S:-60} bench_kernels.py --impl ${K_IMPL:-current,legacy} --time --batches 1,1024,4096 --cases step-exact-cholesky,grad-projector-exact-cholesky
+want kernels && part kernels ${K_S:-90} bench_kernels.py --impl ${K_IMPL:-current} --unroll ${K_UNROLL:-1,8} --time --batches 1,1024,4096 --cases step-exact-cholesky,grad-projector-exact-cholesky
 want gradients_tune && part gradients_tune ${GT_S:-110} bench_gradients.py --horizons 300 --batches 256 --repeat 3 --variants off/full/default,solver/straight_through/default
 # tuning (issue 15; TUNING): one task per part; the test set is the same 1024 envs (fixed seeds) in every tuning
 # part. Measured on an H200 (session 4, results/gpu/2026-12-16-s4): t14_track got through adam, many and cmaes in

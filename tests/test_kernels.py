@@ -65,3 +65,18 @@ def test_kernels_by_source_attributes_forward_and_reverse_kernels():
         assert sum(v["forward"] + v["reverse"] for v in parts.values()) == bk.count_kernels(text)["kernels"]
     assert bk.kernels_by_source(fwd)["controller"]["reverse"] == 0
     assert bk.kernels_by_source(rev)["controller"]["reverse"] > 0
+
+
+def test_unrolled_scan_runs_the_same_steps():
+    """--unroll times the same computation: a scan of 6 steps, 4 per loop iteration (a remainder of 2), gives the
+    rolled scan's result, and its loop runs fewer iterations (one while loop either way, more kernels inside)."""
+    import jax
+    import numpy as np
+
+    f, args, scan = bk.build_case("projector-exact-cholesky", 2)
+    rolled, unrolled = (jax.jit(scan(6, u)) for u in (1, 4))
+    np.testing.assert_allclose(np.asarray(unrolled(*args)), np.asarray(rolled(*args)), rtol=1e-6, atol=1e-7)
+    counts = [bk.count_kernels(g.lower(*args).compile().as_text()) for g in (rolled, unrolled)]
+    assert counts[1]["kernels"] > counts[0]["kernels"], counts
+    row = bk.measure("projector-exact-cholesky", batch=2, time_steps=8, unroll=4)
+    assert row["unroll"] == 4 and row["scan_steps"] == 8 and row["scan_us_per_step"] > 0
