@@ -11,8 +11,6 @@ cubic B-spline in time), ``mlp`` (:func:`impedax.sim.mlp_variable_impedance`, 1 
 
 from __future__ import annotations
 
-import numpy as np
-
 TASKS = ("panda_track", "iiwa_track", "panda_wipe")
 PARAMS = ("gains", "schedule", "mlp", "residual_mlp")
 
@@ -78,15 +76,9 @@ def parameterise(kind, base, horizon_s, knots=16, mlp_seed=0):
     from impedax import tuning
     from impedax.sim import policies
 
-    if kind == "gains":
-        return base, policies.impedance_policy
-    if kind == "schedule":
-        return tuning.schedule_space(base, knots, horizon_s), policies.schedule_policy
     if kind == "mlp":
         return tuning.Space(policies.init_mlp(jax.random.PRNGKey(mlp_seed)), tuning.Free()), \
             policies.mlp_variable_impedance
-    if kind == "residual_mlp":  # the base gains in their bounds, the weights free, the scale range fixed
-        init = policies.init_residual_mlp(jax.random.PRNGKey(mlp_seed), base.initial)
-        return tuning.Space(init, policies.ResidualMLP(base.transforms, tuning.Free(), tuning.Fixed())), \
-            policies.residual_mlp_impedance
-    raise ValueError(f"unknown parameterisation {kind!r}; {PARAMS}")
+    if kind not in PARAMS:
+        raise ValueError(f"unknown parameterisation {kind!r}; {PARAMS}")
+    return tuning.policy_space(kind, base, duration=horizon_s, n_knots=knots, key=jax.random.PRNGKey(mlp_seed))

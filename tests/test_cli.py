@@ -332,6 +332,52 @@ def test_tune_command_wiring(tmp_path, monkeypatch, capsys):
     assert seen["cost"] == 2 * 2 * 2 * 2 * 20  # 'auto' weighs the derivatives in: the windowed reverse pass
 
 
+def test_tune_params_schedule_and_residual_mlp_are_tuned_saved_and_run(tmp_path, monkeypatch):
+    """``impedax tune --params``: the objective differentiates the chosen parameterisation with its policy
+    (a schedule of --knots knots over the horizon; the residual MLP on the task's gains, starting at them), the
+    answer is saved with its policy (demo/evaluate --gains run it) and run on the held-out C-engine envs. The
+    optimisation is replaced (it returns the space's start with one change, so the file must hold the answer)."""
+    from impedax import tuning
+    from impedax.sim import policies
+
+    seen = {}
+
+    def fake_tune(objective, states, optimizer, n_iters, patience, progress, out_dir, projected):
+        sp = objective.space
+        p = sp.constrain(sp.init())
+        seen.update(policy=objective.policy, n=int(sp.ravel(sp.init()).size), start=p)
+        if isinstance(p, policies.ResidualMLP):  # a non-zero output bias: a policy other than its base
+            w = list(p.weights)
+            w[-1] = (w[-1][0], w[-1][1].at[0].set(0.5))
+            p = p.replace(weights=w)
+        hist = [dict(iteration=0, loss=1.0, terms={}, grad_norm=0.1, env_steps=40, wall_s=0.1, best=1.0)]
+        return tuning.TuneResult(params=p, theta=None, best_loss=1.0, history=hist, stopped="iterations",
+                                 compile_s=0.0)
+
+    monkeypatch.setattr(tuning, "tune", fake_tune)
+    common = ["tune", "--envs", "2", "--steps", "20", "--iterations", "1", "--eval-envs", "2", "--eval-steps", "30"]
+    assert cli.main(common + ["--params", "schedule", "--knots", "4", "--out", str(tmp_path / "s")]) == 0
+    assert seen["policy"] is policies.schedule_policy and seen["n"] == 4 * 14
+    assert np.asarray(seen["start"].knots.stiffness).shape == (4, 6)
+    assert abs(float(seen["start"].duration) - 20 * 0.001) < 1e-9  # the knots span the 20 ms horizon
+    _, sched, meta = tuning.load_policy(tmp_path / "s" / "gains.json")
+    assert isinstance(sched, policies.GainSchedule) and meta["params"] == "schedule"
+
+    assert cli.main(common + ["--params", "residual_mlp", "--stiffness", "300", "30", "--out", str(tmp_path / "r")]) == 0
+    assert seen["policy"] is policies.residual_mlp_impedance and seen["n"] == 1914
+    np.testing.assert_allclose(seen["start"].base.stiffness, [300.0] * 3 + [30.0] * 3, rtol=1e-5)  # the flags' base
+    policy, saved, _ = tuning.load_policy(tmp_path / "r" / "gains.json")
+    assert policy is policies.residual_mlp_impedance and isinstance(saved, policies.ResidualMLP)
+    assert float(saved.weights[-1][1][0]) == 0.5  # the answer, not the start
+    m = json.loads((tmp_path / "r" / "metrics.json").read_text())
+    assert m["params"] == "residual_mlp" and m["n_parameters"] == 1914
+    assert m["tuned_gains"]["policy_params"] == "ResidualMLP"
+    # held out: the tuned policy, not the constant gains (its first stiffness is 1.65x the base's: other errors)
+    ini, tun = (np.asarray(m["held_out"][k]["per_env"]["rms_position_error"]) for k in ("initial", "tuned"))
+    assert ini.shape == tun.shape == (2,) and not np.allclose(ini, tun, rtol=1e-6)
+    assert cli.main(common + ["--params", "mlp"]) == 2  # the plain MLP: the experiment's, not a CLI choice
+
+
 def test_bench_builtin(tmp_path, capsys):
     assert cli.main(["bench", "--list"]) == 0
     assert "controller" in capsys.readouterr().out

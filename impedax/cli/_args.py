@@ -187,6 +187,14 @@ def build_parser() -> argparse.ArgumentParser:
                         "reverse pass; measured best on the wipe; 1: derivatives only, best in free space: "
                         "experiments/README_tuning.md), or 'auto': chosen every iteration from how far the "
                         "derivatives persistently disagree with the finite differences")
+    t.add_argument("--params", choices=("gains", "schedule", "residual_mlp"), default="gains",
+                   help="what is tuned (impedax.tuning.policy_space): 'gains': the 14 constant gains; 'schedule': "
+                        "the gains on --knots knots over the --steps horizon, blended smoothly (14 x knots); "
+                        "'residual_mlp': the constant gains and an MLP of position error, twist and contact force "
+                        "that scales their 6 stiffnesses and 6 dampings every step within 2.7x (1 914 parameters; "
+                        "where one gradient learner beat Sep-CMA-ES with 25x its env-steps: "
+                        "experiments/README_tuning.md). Saved with its policy, run by demo/evaluate --gains")
+    t.add_argument("--knots", type=_positive_int, default=16, help="--params schedule: knots over the horizon")
     t.add_argument("--truncate", type=_positive_int, default=None, help="truncated BPTT every k steps")
     t.add_argument("--checkpoint", action="store_true", help="jax.checkpoint each step (bounded memory)")
     t.add_argument("--parallel", action="store_true",

@@ -106,14 +106,18 @@ def run_tune(args) -> int:
     except ValueError as e:
         raise UsageError(f"--dynamics-grad {args.dynamics_grad}: {e}") from None
     zero_axes = (2,) if args.task == "wipe" else ()
-    space = tuning.gains_space(initial=gains0, zero_stiffness_axes=zero_axes)
+    space, policy = tuning.policy_space(args.params, tuning.gains_space(initial=gains0, zero_stiffness_axes=zero_axes),
+                                        duration=args.steps * env.control_dt, n_knots=args.knots,
+                                        key=jax.random.PRNGKey(args.seed))
+    n_params = int(space.ravel(space.init()).size)  # the tuned ones (a schedule's knot times are fixed)
     loss = task.loss()  # the task's own tuning loss
     if args.continuous_force:
         loss = tuning.with_continuous_force(loss)  # the plane: the bound task's (LossContext.of)
-    obj = tuning.Objective(env, space, loss, n_steps=args.steps, truncate=args.truncate, checkpoint=args.checkpoint,
-                           parallel=args.parallel)
+    obj = tuning.Objective(env, space, loss, n_steps=args.steps, policy=policy, truncate=args.truncate,
+                           checkpoint=args.checkpoint, parallel=args.parallel)
     opt = {"adam": optax.adam, "sgd": optax.sgd, "adamw": optax.adamw}[args.optimizer](args.lr)
-    _say(f"impedax tune: {robot.name}, task {args.task}, {B} envs x {args.steps} steps per iteration, "
+    _say(f"impedax tune: {robot.name}, task {args.task}, {args.params} ({n_params} parameters), "
+         f"{B} envs x {args.steps} steps per iteration, "
          f"{args.iterations} iterations of {args.optimizer}(lr={args.lr}), randomization {args.randomize}, "
          f"on {_device_line()}")
     advice = _contact_advice(args, task)
@@ -130,7 +134,7 @@ def run_tune(args) -> int:
         raise RuntimeError(f"tuning stopped before the first iteration ({res.stopped})")
     best = res.params
     tuning.save_gains(out / "gains.json", best, meta=dict(gains=gains_dict(best), best_loss=res.best_loss,
-                                                          robot=robot.name, task=args.task))
+                                                          robot=robot.name, task=args.task, params=args.params))
     plotting.plot_learning_curve(hist, x="env_steps", keys=["loss"], path=out / "learning_curve.png",
                                  title=f"Tuning {robot.name} ({args.task}): {B} envs x {args.steps} steps")
     _say(f"\nloss {hist[0]['loss']:.5g} -> best {res.best_loss:.5g} after {len(hist)} iterations "
@@ -145,15 +149,16 @@ def run_tune(args) -> int:
         env_c = Env(robot, cfg, task=task, backend="mujoco", randomization=rnd)
         st = env_c.reset(jax.random.PRNGKey(args.seed + 1000), args.eval_envs)  # envs the tuning never saw
         evaluation = {}
-        for name, g in (("initial", gains0), ("tuned", best)):
-            _, _, per_env, timing = run_rollout(env_c, st, sim.impedance_policy, g, args.eval_steps, (),
-                                                args.progress, f"held-out {name}")
+        for name, g, pol in (("initial", gains0, sim.impedance_policy), ("tuned", best, policy)):
+            _, _, per_env, timing = run_rollout(env_c, st, pol, g, args.eval_steps, (), args.progress,
+                                                f"held-out {name}")
             evaluation[name] = dict(gains=gains_dict(g), summary=sim.summarize(per_env), per_env=per_env,
                                     timing=timing)
             _say(f"\n[{name} gains, {args.eval_envs} held-out envs x {args.eval_steps} steps, MuJoCo C]")
             _say(metrics_table(evaluation[name]["summary"], args.task))
             _say(_throughput_line(timing, args.eval_envs))
-    write_json(out / "metrics.json", dict(command="tune", robot=robot.name, task=args.task, n_envs=B,
+    write_json(out / "metrics.json", dict(command="tune", robot=robot.name, task=args.task, params=args.params,
+                                          n_parameters=n_params, n_envs=B,
                                           n_steps=args.steps, iterations=len(hist), stopped=res.stopped,
                                           initial_loss=hist[0]["loss"], best_loss=res.best_loss,
                                           compile_s=res.compile_s, device=_device_line(),

@@ -34,7 +34,8 @@ from impedax.tuning.losses import (RECORDS, TERMS, Loss, LossContext, tracking_l
                                    with_continuous_force)
 from impedax.tuning.loop import TuneResult, tune
 from impedax.tuning.objective import FilterEnv, Objective, WithFilters, check_differentiable, make_env
-from impedax.tuning.params import Bounded, Fixed, Free, LogScale, Softplus, Space, Transform, gains_space, per_element, schedule_space
+from impedax.tuning.params import (POLICY_SPACES, Bounded, Fixed, Free, LogScale, Softplus, Space, Transform, gains_space,
+                                   per_element, policy_space, residual_mlp_space, schedule_space)
 from impedax.tuning.problem import Problem
 
 #: Method constructors by name (``impedax tune --method``).
@@ -43,6 +44,7 @@ METHODS = dict(adam=methods.gradient, many=methods.many, cmaes=blackbox.cmaes, s
 
 __all__ = [
     "Space", "Transform", "LogScale", "Softplus", "Bounded", "Free", "Fixed", "per_element", "gains_space", "schedule_space",
+    "residual_mlp_space", "policy_space", "POLICY_SPACES",
     "Loss", "LossContext", "TERMS", "RECORDS", "tracking_loss", "wiping_loss", "with_continuous_force",
     "Objective", "FilterEnv", "WithFilters", "make_env", "check_differentiable",
     "tune", "TuneResult", "Problem", "run", "RunResult", "methods", "blackbox", "smoothing", "METHODS", "save_gains", "load_gains", "load_policy", "POLICIES", "apply_to_command", "apply_to_config",

@@ -358,3 +358,41 @@ def schedule_space(base: Space, n_knots: int = 16, duration: float = 1.0) -> Spa
     from impedax.sim.policies import GainSchedule
 
     return Space(GainSchedule.constant(base.initial, n_knots, duration), GainSchedule(base.transforms, Fixed()))
+
+
+def residual_mlp_space(base: Space, key=None, hidden=(32, 32), max_log_scale: float = 1.0) -> Space:
+    """A :class:`Space` over a :class:`impedax.sim.policies.ResidualMLP` on ``base`` (e.g. :func:`gains_space`):
+    the base gains tuned in ``base``'s bounds, the MLP's weights free (its output layer starts at zero, so the
+    policy starts at ``base.initial`` exactly), the scale range ``max_log_scale`` fixed. ``key``: the hidden
+    layers' initialisation (default ``PRNGKey(0)``)."""
+    from impedax.sim.policies import ResidualMLP, init_residual_mlp
+
+    key = jax.random.PRNGKey(0) if key is None else key
+    init = init_residual_mlp(key, base.initial, hidden=hidden, max_log_scale=max_log_scale)
+    return Space(init, ResidualMLP(base.transforms, Free(), Fixed()))
+
+
+#: The parameterisations of :func:`policy_space`, by name.
+POLICY_SPACES = ("gains", "schedule", "residual_mlp")
+
+
+def policy_space(kind: str, base: Space, duration: float = 1.0, n_knots: int = 16, key=None):
+    """``(space, policy)`` of a parameterisation of the impedance over ``base`` (a :class:`Space` over constant
+    :class:`impedax.sim.Gains`, e.g. :func:`gains_space`), for :class:`impedax.tuning.Objective` and the saved
+    file's policy:
+
+    - ``"gains"``: ``base`` itself, :func:`impedax.sim.impedance_policy` (``base.size`` parameters);
+    - ``"schedule"``: :func:`schedule_space` of ``n_knots`` knots over ``duration`` [s] (the rollout's length),
+      :func:`impedax.sim.policies.schedule_policy`;
+    - ``"residual_mlp"``: :func:`residual_mlp_space` (``key``: its initialisation),
+      :func:`impedax.sim.policies.residual_mlp_impedance`.
+    """
+    from impedax.sim import policies
+
+    if kind == "gains":
+        return base, policies.impedance_policy
+    if kind == "schedule":
+        return schedule_space(base, n_knots, duration), policies.schedule_policy
+    if kind == "residual_mlp":
+        return residual_mlp_space(base, key), policies.residual_mlp_impedance
+    raise ValueError(f"policy_space: unknown parameterisation {kind!r}; one of {POLICY_SPACES}")
