@@ -381,7 +381,7 @@ def policy_space(kind: str, base: Space, duration: float = 1.0, n_knots: int = 1
     :class:`impedax.sim.Gains`, e.g. :func:`gains_space`), for :class:`impedax.tuning.Objective` and the saved
     file's policy:
 
-    - ``"gains"``: ``base`` itself, :func:`impedax.sim.impedance_policy` (``base.size`` parameters);
+    - ``"gains"``: ``base`` itself, :func:`impedax.sim.impedance_policy` (14 parameters for the default gains);
     - ``"schedule"``: :func:`schedule_space` of ``n_knots`` knots over ``duration`` [s] (the rollout's length),
       :func:`impedax.sim.policies.schedule_policy`;
     - ``"residual_mlp"``: :func:`residual_mlp_space` (``key``: its initialisation),
