@@ -431,7 +431,7 @@ def run_task(name, a, out: Path):
         results[gm].update(steps_ratios(results, gm, bb))
     tdir = out / name
     tdir.mkdir(parents=True, exist_ok=True)
-    pol_name = {"gains": None, "schedule": "schedule", "mlp": "mlp", "residual_mlp": "residual_mlp"}[a.params]
+    pol_name = "mlp" if a.params == "mlp" else None  # plain MLP weights; the other types name their policy
     for (m, tag), v in zip(labels, vecs):
         if tag == "final":
             tuning.save_gains(tdir / f"{m.replace(':', '_lr')}_params.json", space.constrain(space.unravel(jnp.asarray(v))), policy=pol_name,

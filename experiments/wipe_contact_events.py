@@ -62,7 +62,7 @@ def main(argv=None):
 
     from _tune_tasks import controller
     from impedax import tuning
-    from impedax.sim import rollout, tasks
+    from impedax.sim import impedance_policy, rollout, tasks
     from impedax.tuning.losses import LossContext, tip_depth
 
     e = tasks.get("panda_wipe")
@@ -71,16 +71,15 @@ def main(argv=None):
     space, loss = e.gains_space(), e.loss()
     rec = tuple(sorted(set(loss.records) | {"contact_force", "position", "orientation"}))
 
-    def load_any(spec):  # (policy, params): constant gains, a schedule, an MLP
+    def load_any(spec):  # (policy, params): constant gains, a schedule, a residual MLP
         run, _, method = spec.rpartition(":")
         return tuning.load_policy(Path(run) / "panda_wipe" / f"{method}_params.json")[:2]
 
     def load(spec):  # constant gains (the scan moves one of them)
         return load_any(spec)[1]
 
-    def simulate(gains, states, policy=None):
-        kw = {} if policy is None else dict(policy=policy)
-        _, traj, _ = rollout(env, states, params=gains, n_steps=a.horizon, record=rec, metrics=False, **kw)
+    def simulate(gains, states, policy=impedance_policy):
+        _, traj, _ = rollout(env, states, policy, gains, n_steps=a.horizon, record=rec, metrics=False)
         ctx = LossContext.of(env, states)
         terms = loss(traj, ctx)[1]
         return (np.asarray(traj["contact_force"])[:, :, 0], {k: np.asarray(v, float) for k, v in terms.items()},
