@@ -23,7 +23,22 @@ Cases (float32, batch ``--batch``):
   backend composes them; the Panda, a Cartesian spring on the measurement as the controller; the values the
   backend takes from MJX are inputs);
 - ``mjx-step`` (``--mjx``): one closed-loop control step of the Panda Reach env on MJX
-  (``impedax.sim.rollout`` with ``n_steps=1``; solver 1 / 4 line-search iterations, contacts off).
+  (``impedax.sim.rollout`` with ``n_steps=1``; solver 1 / 4 line-search iterations, contacts off);
+- ``physics-step`` (``--mjx``): the physics alone of the same env (``vmap(mjx.step)`` with gravity compensation,
+  ``bench_closed_loop.py``'s baseline): the two side by side give the kernels impedax adds to a step.
+
+``--per-step`` also compiles each case's ``lax.scan`` of 4 steps and counts the kernels of its loop body (one
+iteration: what a step launches inside a rollout; an inner loop's body, such as MJX's solver iterations, once):
+``step_kernels``, ``step_fusions``, ``step_copies`` (loop-carried copies), ``step_library_calls``.
+
+``--target h100`` / ``h200`` compiles for that GPU without one (XLA's deviceless ahead-of-time compilation: the
+CUDA plugin's compiler, given the device's properties, :data:`GPU_TARGETS`): the GPU's own optimised HLO on any
+machine, so the launch floor of a change can be counted before a GPU is had. Needs ``jax-cuda12-plugin`` of the
+installed jax's version (``pip install "jax-cuda12-plugin==$(python -c 'import jax; print(jax.__version__)')"``,
+Python >= 3.12 for jax >= 0.11), no GPU, driver or CUDA libraries; counts only (no ``--time``). Checked against
+counts measured on an H200 (session 12, commit 45b0a05, ``results/gpu/2026-12-17-s12/call4``): the controller
+step 16 kernels at 1 and 1 024 robots and the projector's reverse pass 6 / 6 / 7 at 1 / 1 024 / 4 096, the same
+numbers from ``--target h200`` (PERFORMANCE.md, session 23).
 
 ``--impl legacy`` runs the same cases with the linear algebra of commit 922ba4b (``J @ J.T`` and matrix-vector
 ``dot`` s around the unrolled Cholesky, autodiff through the factorization; the controller's ``jac @ dq``),
@@ -33,6 +48,7 @@ per loop iteration (``lax.scan(unroll=8)``), which separates the loop's own per-
 
     python experiments/bench_kernels.py --out results/kernels
     python experiments/bench_kernels.py --impl current,legacy --time --batches 1,1024,4096 --out ...   # GPU
+    python experiments/bench_kernels.py --target h100 --mjx --per-step --batches 4096 --out ...      # no GPU
 """
 
 from __future__ import annotations
@@ -77,9 +93,9 @@ def _computations(text: str):
     return comps, entry
 
 
-def _kernels(hlo_text: str):
-    """``(opcode, line)`` of every non-trivial instruction of the entry computation and of the computations
-    it runs (while bodies and conditions, conditional branches, calls), each computation once; the
+def _kernels(hlo_text: str, root: str | None = None):
+    """``(opcode, line)`` of every non-trivial instruction of the entry computation (or of ``root``) and of the
+    computations it runs (while bodies and conditions, conditional branches, calls), each computation once; the
     control-flow instructions themselves (while, conditional, call) are yielded too."""
     comps, entry = _computations(hlo_text)
     seen = set()
@@ -107,7 +123,7 @@ def _kernels(hlo_text: str):
                 if m:
                     yield from visit(m.group(1))
 
-    yield from visit(entry)
+    yield from visit(root or entry)
 
 
 #: Where a kernel comes from, by the innermost source file of its stack that names a part (first match wins;
@@ -175,11 +191,26 @@ def kernels_by_source(hlo_text: str) -> dict:
     return out
 
 
-def count_kernels(hlo_text: str) -> dict:
-    """Kernel counts of an optimised HLO module (``compiled.as_text()``); see the module docstring."""
+def loop_body_kernels(hlo_text: str) -> dict:
+    """Counts of the kernels one iteration of the module's outermost loop launches (the body of the entry's
+    first ``while``; loops inside it count their body once): ``step_kernels``, ``step_fusions``, ``step_copies``,
+    ``step_library_calls``. Empty when the entry runs no loop."""
+    comps, entry = _computations(hlo_text)
+    body = next((m for op, line in comps.get(entry, []) if op == "while"
+                 for m in [re.search(r"body=%?([\w.\-]+)", line)] if m), None)
+    if body is None:
+        return {}
+    c = count_kernels(hlo_text, root=body.group(1))
+    return dict(step_kernels=c["kernels"], step_fusions=c["fusions"], step_copies=c["other_ops"].get("copy", 0),
+                step_library_calls=c["library_calls"])
+
+
+def count_kernels(hlo_text: str, root: str | None = None) -> dict:
+    """Kernel counts of an optimised HLO module (``compiled.as_text()``); see the module docstring. ``root``:
+    count from that computation instead of the entry."""
     c = Counter()
     other, targets, kinds = Counter(), Counter(), Counter()
-    for op, line in _kernels(hlo_text):
+    for op, line in _kernels(hlo_text, root):
         c["kernels"] += 1
         lib = _LIBRARY_FUSION.search(line) if op == "fusion" else None
         if lib:  # a fusion XLA's CPU backend hands to a library (YNNPACK, XNNPACK, oneDNN): a library call
@@ -351,6 +382,8 @@ def build_case(case: str, batch: int):
 
     if case == "mjx-step":
         return _mjx_case(batch)
+    if case == "physics-step":
+        return _physics_case(batch)
     if case == "grad-tree-period":
         return _tree_period_case(batch)
     kind, _, mode = case.partition("-")
@@ -448,7 +481,7 @@ def _tree_period_case(batch: int):
     return f, (jnp.float32(50.0), q, v, raw_v, meas_v, next_v), scan
 
 
-def _mjx_case(batch: int):
+def _mjx_env(batch: int):
     import jax
 
     import impedax.robots as robots
@@ -456,7 +489,36 @@ def _mjx_case(batch: int):
 
     env = sim.Env(robots.load("panda"), task=sim.Reach(), backend="mjx", contacts=False, solver_iterations=1,
                   ls_iterations=4)
-    state = env.reset(jax.random.PRNGKey(0), batch)
+    return env, env.reset(jax.random.PRNGKey(0), batch)
+
+
+def _physics_case(batch: int):
+    """``bench_closed_loop.py``'s ``physics`` row: ``vmap(mjx.step)`` with ``ctrl = qfrc_bias`` (gravity
+    compensation through the motors), the same env and settings as ``mjx-step``."""
+    import jax
+    import jax.numpy as jnp
+
+    from impedax.sim.env import Env
+
+    env, state = _mjx_env(batch)
+    mjx, mx, arm = Env._mjx_module(), env.mjx_model, env.arms[0]
+    act, dofs = jnp.asarray(arm.actuator_ids), jnp.asarray(arm.dof_adr)
+
+    def one(dx):
+        return mjx.step(mx, dx.replace(ctrl=dx.ctrl.at[act].set(dx.qfrc_bias[dofs])))
+
+    def f(dx):
+        return jax.vmap(one)(dx)
+
+    def scan(steps, unroll=1):
+        return lambda dx: jax.lax.scan(lambda d, _: (f(d), None), dx, None, length=steps, unroll=unroll)[0]
+    return f, (state.physics,), scan
+
+
+def _mjx_case(batch: int):
+    import impedax.sim as sim
+
+    env, state = _mjx_env(batch)
 
     def f(st):
         return sim.rollout(env, st, n_steps=1, record=(), metrics=False, jit=False)[0]
@@ -473,16 +535,77 @@ def _mjx_case(batch: int):
 CPU_DEFAULT_OPTIONS = {"xla_backend_optimization_level": 3, "xla_cpu_use_fusion_emitters": True}
 
 
-def measure(case: str, batch: int, impl: str = "current", time_steps: int = 0, unroll: int = 1) -> dict:
-    """Counts (and, with ``time_steps``, us per step in a scan of ``unroll`` steps per loop iteration) of one
-    case."""
+#: Device properties XLA's GPU compiler plans kernels for (``--target``): the CUDA runtime's device query on an
+#: H100 SXM5 80 GB / H200 SXM 141 GB (compute capability 9.0, 132 SMs). Fusion decisions depend on few of them.
+GPU_TARGETS = {
+    "h100": dict(description="NVIDIA H100 80GB HBM3", memory=84_929_347_584, bandwidth=3_352_320_000_000),
+    "h200": dict(description="NVIDIA H200", memory=150_110_011_392, bandwidth=4_800_000_000_000),
+}
+
+
+def gpu_target_config(name: str) -> str:
+    """The ``GpuTargetConfig`` text proto of a :data:`GPU_TARGETS` entry (deviceless compilation)."""
+    t = GPU_TARGETS[name]
+    return f"""gpu_device_info {{
+  threads_per_block_limit: 1024 threads_per_warp: 32 shared_memory_per_block: 49152
+  shared_memory_per_core: 233472 threads_per_core_limit: 2048 core_count: 132 fpus_per_core: 128
+  block_dim_limit_x: 2147483647 block_dim_limit_y: 65535 block_dim_limit_z: 65535
+  memory_bandwidth: {t["bandwidth"]} l2_cache_size: 52428800 clock_rate_ghz: 1.98
+  device_memory_size: {t["memory"]} shared_memory_per_block_optin: 232448
+  cuda_compute_capability {{ major: 9 minor: 0 }}
+  registers_per_core_limit: 65536 registers_per_block_limit: 65536
+}}
+platform_name: "CUDA"
+dnn_version_info {{ major: 9 minor: 7 }}
+runtime_version {{ major: 12 minor: 8 }}
+device_description_str: "{t["description"]}"
+"""
+
+
+_TARGET_SHARDING = {}
+
+
+def target_compile(fn, args, target: str | None, options=None):
+    """``jax.jit(fn)`` compiled for ``args``: for this machine's default device (``target=None``) or, without
+    one, for a :data:`GPU_TARGETS` GPU (the arguments become abstract shapes on that device)."""
     import jax
 
-    options = CPU_DEFAULT_OPTIONS if jax.default_backend() == "cpu" else None
+    if target is None:
+        return jax.jit(fn).lower(*args).compile(options)
+    if target not in _TARGET_SHARDING:
+        from jax.experimental import topologies
+
+        try:
+            topo = topologies.get_topology_desc(platform="cuda", target_config=gpu_target_config(target),
+                                                topology="1x1x1")
+        except Exception as e:  # noqa: BLE001 (the message names what is missing)
+            raise SystemExit(f"--target {target}: deviceless GPU compilation needs jax-cuda12-plugin=={jax.__version__} "
+                             f"(pip install it; no GPU needed): {type(e).__name__}: {e}") from e
+        mesh = topologies.make_mesh(topo, (1,), ("x",))
+        _TARGET_SHARDING[target] = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
+    sh = _TARGET_SHARDING[target]
+    abstract = jax.tree_util.tree_map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=sh), args)
+    return jax.jit(fn).lower(*abstract).compile()
+
+
+def measure(case: str, batch: int, impl: str = "current", time_steps: int = 0, unroll: int = 1,
+            per_step: bool = False, target: str | None = None) -> dict:
+    """Counts (and, with ``time_steps``, us per step in a scan of ``unroll`` steps per loop iteration; with
+    ``per_step``, the kernels of one iteration of a scan of 4 steps) of one case; ``target``: a
+    :data:`GPU_TARGETS` GPU to compile for without one (counts only)."""
+    import jax
+
+    if target is not None and time_steps:
+        raise ValueError("target: counts only (a deviceless compile does not run)")
+    options = CPU_DEFAULT_OPTIONS if target is None and jax.default_backend() == "cpu" else None
     with use_impl(impl):
         f, args, scan = build_case(case, batch)
-        compiled = jax.jit(f).lower(*args).compile(options)
+        compiled = target_compile(f, args, target, options)
         row = dict(case=case, impl=impl, batch=batch, **count_kernels(compiled.as_text()))
+        if target is not None:
+            row["target"] = target
+        if per_step:
+            row.update(loop_body_kernels(target_compile(scan(4), args, target, options).as_text()))
         if time_steps:
             run = jax.jit(scan(time_steps, unroll)).lower(*args).compile(options)
             t = bc.timeit(lambda: run(*args), repeat=5, min_time=0.3, sync=bc.block)
@@ -493,7 +616,8 @@ def measure(case: str, batch: int, impl: str = "current", time_steps: int = 0, u
 def main():
     p = bc.parser(__doc__.split("\n")[0], "results/kernels")
     p.add_argument("--cases", default=",".join(CASES), help="comma-separated (default: %(default)s)")
-    p.add_argument("--mjx", action="store_true", help="add the mjx-step case (compiles an MJX step)")
+    p.add_argument("--mjx", action="store_true",
+                   help="add the mjx-step and physics-step cases (compiles an MJX step each)")
     p.add_argument("--impl", default="current",
                    help="current,legacy,reduce (legacy: the 922ba4b projectors; reduce: jnp.sum for small sums)")
     p.add_argument("--batches", default="64", help="comma-separated batch sizes (default 64)")
@@ -502,25 +626,38 @@ def main():
     p.add_argument("--unroll", default="1",
                    help="--time: comma-separated scan unroll factors (steps per loop iteration), e.g. 1,8: how much "
                         "of the per-step time is the loop's own per-iteration overhead")
+    p.add_argument("--per-step", action="store_true",
+                   help="also count the kernels of one iteration of each case's scan (step_kernels, step_copies)")
+    p.add_argument("--target", choices=sorted(GPU_TARGETS), default=None,
+                   help="compile for this GPU without one (deviceless; needs jax-cuda12-plugin; counts only)")
     a = p.parse_args()
+    if a.target and a.time:
+        p.error("--target counts kernels without a GPU: no --time")
+    if a.target:  # the plugin's check of the CUDA libraries is for running, not for compiling
+        os.environ.setdefault("JAX_SKIP_CUDA_CONSTRAINTS_CHECK", "1")
     unrolls = [int(u) for u in a.unroll.split(",") if u]
     if not unrolls or any(u < 1 for u in unrolls) or (unrolls != [1] and not a.time):
         p.error(f"--unroll: factors >= 1, and other than 1 only with --time; got {a.unroll!r}")
-    cases = [c for c in a.cases.split(",") if c] + (["mjx-step"] if a.mjx else [])
+    cases = [c for c in a.cases.split(",") if c] + (["physics-step", "mjx-step"] if a.mjx else [])
     info = bc.machine_info()
+    if a.target:
+        info.update(target=a.target, target_device=GPU_TARGETS[a.target]["description"])
     rows = []
     cols = ["case", "impl", "batch", "kernels", "fusions", "library_calls", "while_loops", "conditionals",
-            "other_unfused"] + (["unroll", "scan_us_per_step"] if a.time else [])
+            "other_unfused"] + (["unroll", "scan_us_per_step"] if a.time else []) + \
+        (["step_kernels", "step_fusions", "step_copies", "step_library_calls"] if a.per_step else [])
     for case in cases:
         for B in (int(x) for x in a.batches.split(",")):
             for impl in a.impl.split(","):
-                steps = (a.steps or (100 if case == "mjx-step" else 1000)) if a.time else 0
+                steps = (a.steps or (100 if case in ("mjx-step", "physics-step") else 1000)) if a.time else 0
                 for u in unrolls if case != "mjx-step" else [1]:
-                    row = measure(case, B, impl, steps, u)
+                    row = measure(case, B, impl, steps, u, per_step=a.per_step, target=a.target)
                     rows.append(row)
                     print(bc.table([row], cols), flush=True)
                     bc.write_json(a.out, "kernels_partial", dict(machine=info, rows=rows, partial=True), quiet=True)
-    title = f"kernels of one compiled step, float32, {info['device_kind']} ({info['backend']}), jax {info['jax']}"
+    where = f"{GPU_TARGETS[a.target]['description']} (deviceless compile on {info['cpu']})" if a.target else \
+        f"{info['device_kind']} ({info['backend']})"
+    title = f"kernels of one compiled step, float32, {where}, jax {info['jax']}"
     print(bc.table(rows, cols, title))
     bc.write_json(a.out, "kernels", dict(machine=info, rows=rows))
 

@@ -28,6 +28,9 @@ want distributed && part distributed 30 bench_distributed.py --batch-per-device 
 GV=${GV:-off/full/default,step/full/default,solver/straight_through/default,every:10/full/default,off/full/no-constraints}
 want gradients_opts && part gradients_opts ${GO_S:-250} bench_gradients.py --horizons 100 --batches 1024 --repeat 3 --variants $GV
 want kernels && part kernels ${K_S:-90} bench_kernels.py --impl ${K_IMPL:-current} --unroll ${K_UNROLL:-1,8} --time --batches 1,1024,4096 --cases step-exact-cholesky,grad-projector-exact-cholesky
+# kernels_cl (session 23): the kernels one closed-loop step launches beside the physics alone's, on the GPU itself
+# (checks the deviceless count of `bench_kernels.py --target h200 --mjx --per-step`; PERFORMANCE.md session 23)
+want kernels_cl && part kernels_cl ${KC_S:-240} bench_kernels.py --mjx --per-step --batches 4096 --cases step-exact-cholesky
 want gradients_tune && part gradients_tune ${GT_S:-110} bench_gradients.py --horizons 300 --batches 256 --repeat 3 --variants off/full/default,solver/straight_through/default
 # tuning (issue 15; TUNING): one task per part; the test set is the same 1024 envs (fixed seeds) in every tuning
 # part. Measured on an H200 (session 4, results/gpu/2026-12-16-s4): t14_track got through adam, many and cmaes in

@@ -80,3 +80,24 @@ def test_unrolled_scan_runs_the_same_steps():
     assert counts[1]["kernels"] > counts[0]["kernels"], counts
     row = bk.measure("projector-exact-cholesky", batch=2, time_steps=8, unroll=4)
     assert row["unroll"] == 4 and row["scan_steps"] == 8 and row["scan_us_per_step"] > 0
+
+
+def test_loop_body_kernels_counts_one_iteration():
+    """--per-step: the kernels of the outermost loop's body only (what one scan step launches), not the entry's
+    work around the loop; a module without a loop has none."""
+    import jax
+    import jax.numpy as jnp
+
+    w = jnp.ones((8, 8))
+
+    def body(x, _):
+        return jnp.sin(x @ w), None  # a dot (a library call on the CPU) and an elementwise kernel
+
+    def run(x):
+        y = jax.lax.scan(body, jnp.cos(x) @ w @ w, None, length=3)[0]  # two dots before the loop
+        return y @ w  # and one after it
+    text = jax.jit(run).lower(jnp.ones((4, 8))).compile().as_text()
+    whole, step = bk.count_kernels(text), bk.loop_body_kernels(text)
+    assert whole["while_loops"] == 1 and whole["library_calls"] == 4, whole
+    assert step["step_library_calls"] == 1 and 1 <= step["step_kernels"] < whole["kernels"], (step, whole)
+    assert bk.loop_body_kernels(jax.jit(lambda x: x @ w).lower(jnp.ones((4, 8))).compile().as_text()) == {}
