@@ -59,8 +59,15 @@ def quaternion_ok(q):
 
 
 def _any(parts):
-    """One reduction over all the parts (one fused loop instead of one per field: measured cheaper)."""
-    return jnp.any(jnp.concatenate([jnp.ravel(p) for p in parts]))
+    """Whether any entry of the (boolean) parts is set: a balanced tree of ORs over the single entries of all the
+    parts. Elementwise, so on a GPU the flag fuses into the kernels that use it, where a reduction is a kernel of
+    its own (``jnp.any``: the controller step 16 -> 14 GPU kernels at 4 096 robots, ``bench_kernels.py --target
+    h200``); the same value."""
+    flat = jnp.concatenate([jnp.ravel(p) for p in parts])
+    xs = jax.lax.split(flat, [1] * flat.shape[0])
+    while len(xs) > 1:
+        xs = [xs[i] | xs[i + 1] for i in range(0, len(xs) - 1, 2)] + ([xs[-1]] if len(xs) % 2 else [])
+    return xs[0][0]
 
 
 def sanitize(obj, names=None, fallback=None):
