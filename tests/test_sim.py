@@ -566,3 +566,27 @@ def test_reset_follows_a_replaced_home_and_task(panda, backend):
     env.task = Reach(offset=(0.2, 0.0, 0.0)).bind(env)
     assert same(env.reset(key, 3), Env(panda, task=Reach(offset=(0.2, 0.0, 0.0)), backend=backend,
                                        randomization=rnd, home=home).reset(key, 3))
+
+
+def test_policy_key_is_fresh_per_step_unless_the_policy_reads_none():
+    """A policy gets a fresh PRNG key per env and step (the envs' keys are split); one with ``uses_key = False``
+    (every built-in policy) leaves the keys as they are and runs the same closed loop."""
+    env = Env(load("panda"), task=Reach(), backend="mujoco")
+    st = env.reset(jax.random.PRNGKey(0), 2)
+
+    def noisy(obs, gains, key):  # a stochastic policy: the commanded position jitters by the key
+        cmd = impedance_policy(obs, gains)
+        return cmd.replace(position=cmd.position + 1e-3 * jax.random.normal(key, cmd.position.shape))
+
+    s1, o1 = env.step(st, policy=noisy)
+    s2, o2 = env.step(s1, policy=noisy)
+    assert not np.array_equal(s1.key, st.key) and not np.array_equal(s2.key, s1.key)
+    assert not np.array_equal(s1.key[0], s1.key[1])  # one key per env
+    jitter = [np.asarray(o["tau"]) for o in (o1, o2)]
+    assert impedance_policy.uses_key is False
+    d1, p1 = env.step(st)  # the default policy: no key read, none split
+    np.testing.assert_array_equal(np.asarray(d1.key), np.asarray(st.key))
+    assert not np.allclose(jitter[0], np.asarray(p1["tau"]), atol=1e-6)  # the noise reached the torque
+    w1, q1 = env.step(st, policy=lambda o, g, k: impedance_policy(o, g, k))  # no attribute: keys split
+    assert not np.array_equal(np.asarray(w1.key), np.asarray(st.key))
+    np.testing.assert_array_equal(np.asarray(q1["tau"]), np.asarray(p1["tau"]))  # the same loop either way

@@ -14,7 +14,9 @@ arm (``Backend.contact_force``).
 ``control(measurement, inputs) -> (tau, disturbance, inputs, outputs)``: ``measurement`` an
 :class:`impedax.Measurement` (B, A, ...); ``inputs`` any pytree the caller threads through (controller and
 task state, time, keys, parameters); ``tau`` (B, A, n) joint torques [Nm]; ``disturbance`` (B, A, 6) an
-external wrench at each flange site in its arm's root frame [N, Nm]; ``outputs`` a dict of (B, ...) arrays.
+external wrench at each flange site in its arm's root frame [N, Nm], or ``None`` for none (a task without a
+disturbance: the flange bodies' ``xfrc_applied`` stay zero and are not written, one GPU kernel less per step);
+``outputs`` a dict of (B, ...) arrays.
 """
 
 from __future__ import annotations
@@ -123,6 +125,16 @@ def table_contact_arms(xp, layout: Layout, geom):
     other = xp.where(g1_table, geom[:, 1], geom[:, 0])
     return (xp.asarray(layout.geom_arm)[other][:, None] == xp.arange(layout.n_arms)[None]) & \
         (g1_table | g2_table)[:, None]
+
+
+def wrench_or_zeros(wrench, tau):
+    """A control function's disturbance as an array: ``wrench``, or zeros (B, A, 6) like ``tau`` (B, A, n) for
+    ``None`` (no disturbance)."""
+    if wrench is not None:
+        return wrench
+    import jax.numpy as jnp
+
+    return jnp.zeros(tau.shape[:-1] + (6,), tau.dtype)
 
 
 def flange_xfrc(xp, wrench, site_pos, com_pos, base_rot):

@@ -37,7 +37,7 @@ import numpy as np
 from impedax import codegen
 from impedax import tree as tree_mod
 from impedax.measure import _static_joint_info, jacobian_from_axes
-from impedax.sim.backend import Layout, flange_xfrc, measure_frames
+from impedax.sim.backend import Layout, flange_xfrc, measure_frames, wrench_or_zeros
 from impedax.sim.c_threads import StateBatch, default_threads, env_models
 from impedax.sim.state import PhysicsState
 from impedax.types import Measurement
@@ -341,7 +341,7 @@ class CBackend:
                 raw = dict(state, mass=mass)
                 tau, wrench, inputs, out = control(self.measure(raw), inputs)
                 xfrc = jax.vmap(lambda w, sp, cp, r: flange_xfrc(jnp, w, sp, cp, r))(
-                    jnp.asarray(wrench, raw["xpos"].dtype), raw["site_xpos"][:, L.sites],
+                    jnp.asarray(wrench_or_zeros(wrench, tau), raw["xpos"].dtype), raw["site_xpos"][:, L.sites],
                     raw["xipos"][:, L.flange_bodies], raw["xmat"][:, L.bases].reshape(-1, L.n_arms, 3, 3))
                 return tau, xfrc, inputs, out
 
@@ -391,7 +391,7 @@ class CBackend:
         tau, wrench, inputs, out = fn(batch.state, batch.mass, inputs)
         ctrl = batch.ctrl
         ctrl[:, L.actuators.ravel()] = np.asarray(tau, float).reshape(B, -1)
-        w = np.asarray(wrench, float)
+        w = np.zeros((B, A, 6)) if wrench is None else np.asarray(wrench, float)
         disturbed = np.any(w != 0.0, axis=(1, 2))
         cf = np.zeros((B, A))
         touch = (disturbed | batch.disturbed).tolist() if disturbed.any() or batch.disturbed.any() else None

@@ -401,7 +401,8 @@ class Env:
           state: from :meth:`reset` or a previous step.
           params: the policy's parameters (default ``Gains.default()``), shared by all envs; a policy
             with the attribute ``batched_params = True`` gets one per env (B leading, e.g. a Command).
-          policy: ``(observation, params, key) -> Command`` for one env's arms.
+          policy: ``(observation, params, key) -> Command`` for one env's arms (``key``: fresh per env and
+            step, unless the policy has the attribute ``uses_key = False``).
           jit: MJX: jit the step (False inside your own ``jit``/``grad``/``scan``); the C engine runs host
             code with one jitted call in any case.
 
@@ -434,10 +435,13 @@ class Env:
         if key not in self._cache:
             batched = bool(getattr(policy, "batched_params", False))
 
+            disturbs = type(self.task).disturbance is not Task.disturbance  # the base task's: none
+            keyed = bool(getattr(policy, "uses_key", True))  # a deterministic policy: no split per step
+
             def one(c, m, s, t, p, k, f):
-                k, sub = jax.random.split(k)
+                k, sub = jax.random.split(k) if keyed else (k, k)
                 tau, c, out = self.control(c, m, s, t, p, sub, f, policy)
-                return tau, c, out, k, self.task.disturbance(s, t)
+                return tau, c, out, k, self.task.disturbance(s, t) if disturbs else None
 
             def control(meas, inputs):
                 cstate, ts, t, params, keys, cf = inputs

@@ -25,7 +25,7 @@ import numpy as np
 
 from impedax import codegen
 from impedax.measure import measure_mjx
-from impedax.sim.backend import Layout, flange_xfrc, table_contact_arms
+from impedax.sim.backend import Layout, flange_xfrc, table_contact_arms, wrench_or_zeros
 
 
 def mjx_module():
@@ -141,9 +141,12 @@ class MJXBackend:
     def _actuate(self, dx, mp, tau, wrench):
         mjx, mxi, L = mjx_module(), self._model(mp), self.layout
         ctrl = dx.ctrl.at[L.actuators.ravel()].set(tau.ravel().astype(dx.ctrl.dtype))
-        w = flange_xfrc(jnp, jnp.asarray(wrench, dx.xfrc_applied.dtype), dx.site_xpos[L.sites],
-                        dx.xipos[L.flange_bodies], dx.xmat[L.bases])
-        dx = dx.replace(ctrl=ctrl, xfrc_applied=dx.xfrc_applied.at[L.flange_bodies].set(w))
+        if wrench is None:  # no disturbance: xfrc_applied stays as reset left it (zero)
+            dx = dx.replace(ctrl=ctrl)
+        else:
+            w = flange_xfrc(jnp, jnp.asarray(wrench, dx.xfrc_applied.dtype), dx.site_xpos[L.sites],
+                            dx.xipos[L.flange_bodies], dx.xmat[L.bases])
+            dx = dx.replace(ctrl=ctrl, xfrc_applied=dx.xfrc_applied.at[L.flange_bodies].set(w))
         dx = mjx.fwd_actuation(mxi, dx)
         dx = mjx.fwd_acceleration(mxi, dx)
         dx = dx.replace(qacc=dx.qacc_smooth) if dx._impl.efc_J.size == 0 else self._solve(mxi, dx)
@@ -206,6 +209,7 @@ class MJXBackend:
         raw, meas = td.sense(q, v, inertial, td.fields_of_mjx(self.mjx_model, dx), jax.vmap(self.measure)(dx))
         tau, wrench, inputs, out = control(meas, inputs)
         new, cf, held, first_force = jax.vmap(self._actuate)(dx, mp, sg(tau), sg(wrench))
+        wrench = wrench_or_zeros(wrench, tau)  # the tree's transition takes the flange wrench
         held = jnp.swapaxes(held, 0, 1)
         if not constraints or dx._impl.efc_J.shape[1] == 0:
             qpos, qvel = td.advance(raw, q, v, tau, wrench, inertial, model.dof_damping, held, dx.ctrl,

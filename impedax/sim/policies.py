@@ -3,6 +3,10 @@
 The default, :func:`impedance_policy`, commands the task's reference with the gains in ``params`` (a
 :class:`Gains` pytree): what gain tuning optimises. A learned variable-impedance policy is any function
 of the same signature that also outputs stiffness and wrench (see :func:`mlp_variable_impedance`).
+
+``key`` is a fresh PRNG key per env and step, for stochastic policies. A policy that never reads it may say so
+with the attribute ``uses_key = False`` (every policy here does): the env then does not split its envs' keys
+each step (their keys stay as reset drew them; one GPU kernel and one copy less per step).
 """
 
 from __future__ import annotations
@@ -303,3 +307,9 @@ def force_feedback_policy(obs: Observation, params: ForceGains, key=None) -> Com
     corr = params.force_gain * err
     wrench = obs.reference.wrench.at[:, :3].add(corr[:, None] * n)
     return cmd.replace(wrench=wrench)
+
+
+for _policy in (impedance_policy, gain_schedule_policy, schedule_policy, mlp_variable_impedance,
+                residual_mlp_impedance, tracking_policy, force_feedback_policy):
+    _policy.uses_key = False  # deterministic: no fresh key per step (see the module docstring)
+del _policy

@@ -175,6 +175,7 @@ class _CommandPolicy:
     """Policy that returns its params: an explicit Command per env (``batched_params``)."""
 
     batched_params = True
+    uses_key = False
 
     def __call__(self, obs, params, key):
         return params
