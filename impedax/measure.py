@@ -26,6 +26,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
+from impedax.linalg import small_sum
 from impedax.types import Measurement
 
 _HINGE = int(mujoco.mjtJoint.mjJNT_HINGE)
@@ -103,8 +104,9 @@ def measure_mjx(mx, dx, arm) -> Measurement:
     # root frame = base body frame
     rot_b = dx.xmat[base]  # columns: base axes in world
     pos_b = dx.xpos[base]
-    position = rot_b.T @ (p - pos_b)
-    jacobian = jnp.concatenate([jacp @ rot_b, jacr @ rot_b], axis=1).T  # (6, n) = [R^T jacp^T; R^T jacr^T]
+    position = small_sum(rot_b * (p - pos_b)[:, None], 0)  # R^T (p - p_b), elementwise (no dot)
+    jac = jnp.concatenate([jacp, jacr], axis=1)  # (n, 6)
+    jacobian = jnp.concatenate([small_sum(jac[:, k:k + 3, None] * rot_b[None], 1) for k in (0, 3)], 1).T
     q_site = _quat_mul(dx.xquat[site_body], jnp.asarray(mx.site_quat[site_id], dtype=p.dtype))
     orientation = _quat_mul(_quat_conj(dx.xquat[base]), q_site)
 
