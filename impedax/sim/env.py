@@ -31,6 +31,7 @@ import numpy as np
 
 import impedax as ix
 from impedax import orientation as ori
+from impedax.linalg import small_sum
 from impedax.measure import measure_mujoco
 from impedax.sim import backend as _backend
 from impedax.sim.backend import flange_xfrc as _flange_xfrc
@@ -479,7 +480,8 @@ class Env:
 
         def unit_ref(tt):
             r = self.task.reference(task_state, tt)
-            return r.replace(orientation=r.orientation / jnp.linalg.norm(r.orientation, axis=-1, keepdims=True))
+            o = r.orientation  # unit length; the norm's sum unrolled (no reduction: one GPU kernel less per step)
+            return r.replace(orientation=o / jnp.sqrt(small_sum(o * o, -1, keepdims=True)))
 
         def d1(tt):
             return jax.jvp(unit_ref, (tt,), (one,))
