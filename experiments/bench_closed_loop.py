@@ -63,6 +63,27 @@ def _env(robot_name: str, backend: str, iterations: int, ls_iterations: int, no_
     return env
 
 
+def physics_step(env, with_mp: bool = False):
+    """One env's control period of the physics alone (the baseline ``physics`` row): ``(dx, mp) -> dx`` with
+    ``ctrl = qfrc_bias`` (gravity compensation through the motors), ``physics_substeps`` ``mjx.step`` s, the
+    per-env model fields of ``mp`` (masses, inertias, damping, friction) when ``with_mp``."""
+    import jax.numpy as jnp
+
+    from impedax.sim.env import Env
+
+    mjx, mx, arm = Env._mjx_module(), env.mjx_model, env.arms[0]
+    act, dofs, sub = jnp.asarray(arm.actuator_ids), jnp.asarray(arm.dof_adr), env.physics_substeps
+
+    def env_step(dx, mp):
+        m = mx.replace(body_mass=mp.body_mass, body_ipos=mp.body_ipos, body_inertia=mp.body_inertia,
+                       dof_damping=mp.dof_damping, dof_frictionloss=mp.dof_frictionloss) if with_mp else mx
+        dx = dx.replace(ctrl=dx.ctrl.at[act].set(dx.qfrc_bias[dofs]))
+        for _ in range(sub):
+            dx = mjx.step(m, dx)
+        return dx
+    return env_step
+
+
 def _timed_call(fn, repeat: int):
     """(compile+first-run seconds, best of ``repeat`` later runs in seconds)."""
     import jax
@@ -80,28 +101,14 @@ def _timed_call(fn, repeat: int):
 
 def mjx_rows(a, info):
     import jax
-    import jax.numpy as jnp
 
     import impedax.sim as sim
-    from impedax.sim.env import Env
 
-    mjx = Env._mjx_module()
     env = _env(a.robot, "mjx", a.iterations, a.ls_iterations, a.no_limits)
-    mx = env.mjx_model
-    arm = env.arms[0]
-    act = jnp.asarray(arm.actuator_ids)
-    dofs = jnp.asarray(arm.dof_adr)
-    sub = env.physics_substeps
     rows = []
 
     def physics_fn(n_steps, with_mp):
-        def env_step(dx, mp):
-            m = mx.replace(body_mass=mp.body_mass, body_ipos=mp.body_ipos, body_inertia=mp.body_inertia,
-                           dof_damping=mp.dof_damping, dof_frictionloss=mp.dof_frictionloss) if with_mp else mx
-            dx = dx.replace(ctrl=dx.ctrl.at[act].set(dx.qfrc_bias[dofs]))
-            for _ in range(sub):
-                dx = mjx.step(m, dx)
-            return dx
+        env_step = physics_step(env, with_mp)
 
         def run(dx, mp):
             def body(dx, _):

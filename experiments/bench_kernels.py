@@ -37,7 +37,7 @@ machine, so the launch floor of a change can be counted before a GPU is had. Nee
 installed jax's version (``pip install "jax-cuda12-plugin==$(python -c 'import jax; print(jax.__version__)')"``,
 Python >= 3.12 for jax >= 0.11), no GPU, driver or CUDA libraries; counts only (no ``--time``). Checked against
 counts measured on an H200 (session 12, commit 45b0a05, ``results/gpu/2026-12-17-s12/call4``): the controller
-step 16 kernels at 1 and 1 024 robots and the projector's reverse pass 6 / 6 / 7 at 1 / 1 024 / 4 096, the same
+step 16 kernels and the projector's reverse pass 6 / 6 / 7 at 1 / 1 024 / 4 096 robots, the same
 numbers from ``--target h200`` (PERFORMANCE.md, session 23).
 
 ``--impl legacy`` runs the same cases with the linear algebra of commit 922ba4b (``J @ J.T`` and matrix-vector
@@ -493,22 +493,17 @@ def _mjx_env(batch: int):
 
 
 def _physics_case(batch: int):
-    """``bench_closed_loop.py``'s ``physics`` row: ``vmap(mjx.step)`` with ``ctrl = qfrc_bias`` (gravity
-    compensation through the motors), the same env and settings as ``mjx-step``."""
+    """``bench_closed_loop.py``'s ``physics`` row (:func:`bench_closed_loop.physics_step`: gravity compensation
+    through the motors), the same env and settings as ``mjx-step``."""
     import jax
-    import jax.numpy as jnp
 
-    from impedax.sim.env import Env
+    from bench_closed_loop import physics_step
 
     env, state = _mjx_env(batch)
-    mjx, mx, arm = Env._mjx_module(), env.mjx_model, env.arms[0]
-    act, dofs = jnp.asarray(arm.actuator_ids), jnp.asarray(arm.dof_adr)
-
-    def one(dx):
-        return mjx.step(mx, dx.replace(ctrl=dx.ctrl.at[act].set(dx.qfrc_bias[dofs])))
+    one = physics_step(env)
 
     def f(dx):
-        return jax.vmap(one)(dx)
+        return jax.vmap(lambda d: one(d, None))(dx)
 
     def scan(steps, unroll=1):
         return lambda dx: jax.lax.scan(lambda d, _: (f(d), None), dx, None, length=steps, unroll=unroll)[0]

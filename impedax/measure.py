@@ -105,8 +105,8 @@ def measure_mjx(mx, dx, arm) -> Measurement:
     rot_b = dx.xmat[base]  # columns: base axes in world
     pos_b = dx.xpos[base]
     position = small_sum(rot_b * (p - pos_b)[:, None], 0)  # R^T (p - p_b), elementwise (no dot)
-    jac = jnp.concatenate([jacp, jacr], axis=1)  # (n, 6)
-    jacobian = jnp.concatenate([small_sum(jac[:, k:k + 3, None] * rot_b[None], 1) for k in (0, 3)], 1).T
+    # (6, n) = [R^T jacp^T; R^T jacr^T], the products elementwise (no dot)
+    jacobian = jnp.concatenate([small_sum(j[:, :, None] * rot_b[None], 1) for j in (jacp, jacr)], 1).T
     q_site = _quat_mul(dx.xquat[site_body], jnp.asarray(mx.site_quat[site_id], dtype=p.dtype))
     orientation = _quat_mul(_quat_conj(dx.xquat[base]), q_site)
 
