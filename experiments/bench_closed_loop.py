@@ -10,7 +10,9 @@ MJX (``--mjx``, batches ``--batches``; default device, a GPU where present):
 - ``impedax``: ``impedax.sim.rollout`` (Hold task, default gains, no recording, no metrics): MJX physics,
   MJX measurements (site pose, Jacobian, mass matrix, bias), the policy and ``impedax.step`` fused in one
   scan; ``impedax+metrics``: the same with the on-the-fly metrics of ``evaluate``; ``impedax-damped``: the
-  simulation's default controller settings but the damped nullspace projector instead of the exact one (SVD).
+  simulation's default controller settings but the damped nullspace projector instead of the exact one (SVD);
+  ``impedax-fused``: ``impedax`` with the control step as one Pallas kernel for all envs
+  (``Env(controller_kernel="fused")``, :mod:`impedax.fused`; GPU only in meaning, not a default row).
 
 Ratios are env-steps/s of each row over ``physics`` (goal for impedax: >= 0.95). An env-step is one
 control period (``physics_substeps`` physics steps; 1 for the embedded models at 1 kHz).
@@ -47,14 +49,16 @@ GOAL_RATIO = 0.95
 GOAL_ENV_STEPS_32768 = 10e6
 
 
-def _env(robot_name: str, backend: str, iterations: int, ls_iterations: int, no_limits: bool, nullspace=None):
+def _env(robot_name: str, backend: str, iterations: int, ls_iterations: int, no_limits: bool, nullspace=None,
+         controller_kernel: str = "xla"):
     import mujoco
 
     import impedax.robots as robots
     import impedax.sim as sim
 
     robot = robots.load(robot_name)
-    env = sim.Env(robot, backend=backend, contacts=False, solver_iterations=iterations, ls_iterations=ls_iterations)
+    env = sim.Env(robot, backend=backend, contacts=False, solver_iterations=iterations, ls_iterations=ls_iterations,
+                  controller_kernel=controller_kernel)
     if nullspace is not None:  # the simulation's own default config with another projector
         env = sim.Env(robot, controller=env.config.replace(nullspace=nullspace), backend=backend,
                       contacts=False, solver_iterations=iterations, ls_iterations=ls_iterations)
@@ -130,6 +134,11 @@ def mjx_rows(a, info):
             state_d = env_d.reset(jax.random.PRNGKey(0), B)
             variants["impedax-damped"] = lambda: sim.rollout(env_d, state_d, n_steps=n_steps, record=(),
                                                              metrics=False)[0]
+        if "impedax-fused" in a.variant_list:  # the control step as one Pallas kernel (impedax.fused)
+            env_f = _env(a.robot, "mjx", a.iterations, a.ls_iterations, a.no_limits, controller_kernel="fused")
+            state_f = env_f.reset(jax.random.PRNGKey(0), B)
+            variants["impedax-fused"] = lambda: sim.rollout(env_f, state_f, n_steps=n_steps, record=(),
+                                                            metrics=False)[0]
         res = {}
         for name, fn in variants.items():
             if name not in a.variant_list:
@@ -377,6 +386,7 @@ def main():
     p.add_argument("--no-limits", action="store_true", help="also disable joint-limit constraints (both sides)")
     p.add_argument("--variants", default=None,
                    help="MJX rows (default physics,physics+modelparams,impedax,impedax+metrics,impedax-damped; "
+                        "also impedax-fused; "
                         "--quick: physics,physics+modelparams,impedax)")
     p.add_argument("--repeat", type=int, default=None, help="timed runs after the first (best is kept)")
     a = p.parse_args()

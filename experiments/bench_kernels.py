@@ -339,6 +339,14 @@ class use_impl:
             ns.project_damped, ns.project_exact_cholesky = _legacy_project_damped, _legacy_project_exact_cholesky
             if hasattr(ctl, "la"):
                 ctl.la = _LegacyLinalg
+        elif self.impl in ("fused", "lanes"):
+            import functools
+
+            import impedax
+            from impedax import fused
+
+            self.saved_step = impedax.step
+            impedax.step = functools.partial(fused.step, impl="pallas" if self.impl == "fused" else "lanes")
         elif self.impl != "current":
             raise ValueError(f"unknown impl {self.impl!r}")
         return self
@@ -350,6 +358,10 @@ class use_impl:
         import importlib
 
         ns.project_damped, ns.project_exact_cholesky, la = self.saved
+        if self.impl in ("fused", "lanes"):
+            import impedax
+
+            impedax.step = self.saved_step
         if la is not None:
             ctl.la = la
         for m, fn in self.sums.items():
@@ -580,7 +592,17 @@ def target_compile(fn, args, target: str | None, options=None):
         _TARGET_SHARDING[target] = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
     sh = _TARGET_SHARDING[target]
     abstract = jax.tree_util.tree_map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=sh), args)
-    return jax.jit(fn).lower(*abstract).compile()
+    with jax.sharding.use_abstract_mesh(_abstract_target_mesh(target)):  # the device kind Pallas lowers for
+        return jax.jit(fn).lower(*abstract).compile()
+
+
+def _abstract_target_mesh(target: str):
+    """A one-device abstract mesh of the target GPU: Pallas' Triton lowering reads the device kind from it."""
+    import jax
+    from jax._src import mesh as mesh_lib
+
+    device = mesh_lib.AbstractDevice(device_kind=GPU_TARGETS[target]["description"], num_cores=132, platform="gpu")
+    return mesh_lib.AbstractMesh((1,), ("x",), axis_types=(jax.sharding.AxisType.Auto,), abstract_device=device)
 
 
 def measure(case: str, batch: int, impl: str = "current", time_steps: int = 0, unroll: int = 1,
@@ -614,7 +636,9 @@ def main():
     p.add_argument("--mjx", action="store_true",
                    help="add the mjx-step and physics-step cases (compiles an MJX step each)")
     p.add_argument("--impl", default="current",
-                   help="current,legacy,reduce (legacy: the 922ba4b projectors; reduce: jnp.sum for small sums)")
+                   help="current,legacy,reduce,fused (legacy: the 922ba4b projectors; reduce: jnp.sum for small sums; fused: "
+                        "impedax.fused.step for impedax.step, the controller as one Pallas kernel; lanes: its "
+                        "lane program as XLA code)")
     p.add_argument("--batches", default="64", help="comma-separated batch sizes (default 64)")
     p.add_argument("--time", action="store_true", help="also time each case in a lax.scan")
     p.add_argument("--steps", type=int, default=None, help="scan length for --time (default 1000; mjx 100)")

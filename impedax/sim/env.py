@@ -30,6 +30,7 @@ import mujoco
 import numpy as np
 
 import impedax as ix
+from impedax import fused as _fused
 from impedax import orientation as ori
 from impedax.linalg import small_sum
 from impedax.measure import measure_mujoco
@@ -125,6 +126,10 @@ class Env:
         fast and reverse-mode friendly), the model's own (100 / 50, early exit at tolerance) on the C engine,
         where 4 iterations leave contact forces unconverged (a few % off in the wiping task).
       impl: MJX implementation (``"jax"`` is needed for gradients).
+      controller_kernel: how the control step is compiled: ``"xla"`` (default: :func:`impedax.step`, XLA's
+        kernels) or ``"fused"`` (:func:`impedax.fused.step`: the same step as one Pallas kernel for all envs'
+        arms on a GPU, the ``jnp`` lane program elsewhere; derivatives are :func:`impedax.step`'s). Needs a
+        config without an SVD or eigendecomposition (:func:`impedax.fused.supported`: the default config is).
       home: the arms' start pose (:class:`HomePose`, root frames); default: the robot's home keyframe.
         The task is bound (:meth:`Task.bind`) against the keyframe's pose in either case.
 
@@ -140,7 +145,7 @@ class Env:
                  backend: str = "mujoco", physics_substeps: Optional[int] = None, gravity_compensation: bool = True,
                  contacts: Union[None, bool, str, Sequence[str]] = None, randomization: Randomization = Randomization(),
                  solver_iterations: Optional[int] = None, ls_iterations: Optional[int] = None, impl: str = "jax",
-                 home: Optional[HomePose] = None):
+                 home: Optional[HomePose] = None, controller_kernel: str = "xla"):
         task = Hold() if task is None else task
         if backend == "auto":
             backend = "mjx" if any(d.platform == "gpu" for d in jax.devices()) else "mujoco"
@@ -156,6 +161,13 @@ class Env:
         if cfg.torque_limit is None:
             cfg = cfg.replace(torque_limit=tuple(float(x) for x in arms[0].tau_max))
         self.config = cfg.replace(compensate_bias=bool(gravity_compensation))
+        if controller_kernel not in ("xla", "fused"):
+            raise ValueError(f"controller_kernel must be 'xla' or 'fused', got {controller_kernel!r}")
+        if controller_kernel == "fused" and not _fused.supported(self.config):
+            raise ValueError(f"controller_kernel='fused' needs nullspace='damped' or 'exact' with "
+                             f"exact_solver='cholesky' (impedax.fused.supported), got nullspace="
+                             f"{self.config.nullspace!r}, exact_solver={self.config.exact_solver!r}")
+        self.controller_kernel = controller_kernel
         self.robot, self.arms, self.backend, self.impl = robot, arms, backend, impl
         self.randomization = randomization
 
@@ -461,7 +473,8 @@ class Env:
         ref = self.reference(task_state, t)
         obs = Observation(meas, ref, t, contact_force)
         cmd = policy(obs, params, key)
-        tau, cstate, info = ix.step(self.config, cstate, meas, cmd, filters=filters)
+        step = _fused.step if self.controller_kernel == "fused" else ix.step
+        tau, cstate, info = step(self.config, cstate, meas, cmd, filters=filters)
         pos_err = meas.position - ref.position
         ori_err = ori.orientation_error(meas.orientation, ref.orientation)
         out = dict(position=meas.position, orientation=meas.orientation, q=meas.q, dq=meas.dq, tau=tau,

@@ -1,0 +1,268 @@
+"""The control step as one GPU kernel per call: :func:`impedax.step`'s law, one thread per robot (Pallas).
+
+On a GPU a batched control step's cost is its kernel launches, not its arithmetic: XLA compiles
+:func:`impedax.step` for 4 096 robots into ~14 kernels (``experiments/bench_kernels.py --target h200``), each
+~1.5 us, for a few hundred floating-point operations per robot. :func:`step` here computes the same step in one
+kernel: the single robot's step is traced (the same jaxpr :func:`impedax.step` maps over the batch) and written
+out as straight-line scalar code over lanes of robots (:mod:`impedax.lanes`), and a Pallas kernel runs it with
+one lane per robot, ``block`` robots per program. Same inputs, outputs and fault handling as
+:func:`impedax.step` (tested against it, bad input included); float32 to rounding (the kernel's ``sqrt``,
+``sin`` and divisions are the GPU's, not XLA's).
+
+Derivatives (``jax.grad``, ``jax.jvp``) are :func:`impedax.step`'s: the fused step is a ``custom_jvp`` whose
+rule differentiates the reference, so a differentiated rollout runs the ``jnp`` step and a forward one (policy
+evaluation, black-box tuning, a rollout under ``jax.lax.stop_gradient``) the kernel.
+
+Platforms: the kernel is compiled by Pallas' Triton backend for NVIDIA (and AMD) GPUs. Elsewhere the default
+evaluates the same lane program with ``jnp`` over the whole batch (``impl="lanes"``: elementwise XLA code), and
+``impl="interpret"`` runs the kernel in Pallas' interpreter (for tests: slow).
+Supported configs: the projectors without a decomposition (``nullspace="damped"``, or ``"exact"`` with
+``exact_solver="cholesky"``); the SVD and the eigendecomposition of the others have no scalar form here
+(``ValueError``).
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from impedax import controller as _ctl
+from impedax import lanes
+from impedax.config import ControllerConfig
+from impedax.types import CORE_NDIM
+from impedax.validation import check_step_inputs
+
+__all__ = ["step", "supported", "BLOCK"]
+
+#: Robots per kernel program (one lane each; a power of two, as Triton's blocks).
+BLOCK = 128
+
+
+def supported(config: ControllerConfig) -> bool:
+    """Whether :func:`step` can fuse ``config``'s law (no SVD or eigendecomposition in it)."""
+    return config.nullspace == "damped" or (config.nullspace == "exact" and config.exact_solver == "cholesky")
+
+
+def _leaf_core(obj, name):
+    core = CORE_NDIM.get(type(obj))
+    return core[name] if core else 0
+
+
+def _split_inputs(state, measurement, command, filters):
+    """Flat input leaves: (array, per-robot shape, batched) for arrays; Python scalars stay static."""
+    nbatch = jnp.ndim(measurement.q) - 1
+    leaves, static = [], []
+    for obj in (state, measurement, command, filters):
+        if obj is None:
+            static.append(None)
+            continue
+        fields = {}
+        for name in obj.__dataclass_fields__:
+            x = getattr(obj, name)
+            if x is None or isinstance(x, (int, float)):
+                fields[name] = ("static", x)
+                continue
+            core = _leaf_core(obj, name)
+            batched = jnp.ndim(x) - core == nbatch and nbatch > 0
+            shape = tuple(jnp.shape(x)[nbatch:]) if batched else tuple(jnp.shape(x))
+            fields[name] = ("input", len(leaves))
+            leaves.append((jnp.asarray(x), shape, batched))
+        static.append((type(obj), tuple(fields.items())))
+    return leaves, tuple(static)
+
+
+def _rebuild(static, values):
+    """The four step arguments from the static layout and one value per input leaf."""
+    out = []
+    for entry in static:
+        if entry is None:
+            out.append(None)
+            continue
+        cls, fields = entry
+        out.append(cls(**{n: (values[v] if kind == "input" else v) for n, (kind, v) in fields}))
+    return out
+
+
+@functools.lru_cache(maxsize=64)
+def _traced(config, static, avals):
+    """The single robot's step as a closed jaxpr over the input leaves (per-robot shapes), and its output tree."""
+    def single(*xs):
+        s, m, c, f = _rebuild(static, xs)
+        return _ctl._step_single(config, s, m, c, f)
+
+    closed, out_shape = jax.make_jaxpr(single, return_shape=True)(*[jax.ShapeDtypeStruct(s, d) for s, d in avals])
+    return closed, jax.tree_util.tree_structure(out_shape), jax.tree_util.tree_leaves(out_shape)
+
+
+def _state_aliases(static, leaves_meta, out_meta):
+    """``(input, output)`` leaf pairs of the state: each batched state field is written in place of the old one
+    (a ``lax.scan`` carry then needs no copy per field and step). The outputs are ``(tau, state, info)``'s leaves:
+    the state's fields follow ``tau``, in the state's field order."""
+    _, fields = static[0]
+    pairs = []
+    for k, (name, (kind, idx)) in enumerate(fields):
+        if kind != "input":
+            continue
+        shape, batched, dtype = leaves_meta[idx]
+        out_shape, out_dtype = out_meta[1 + k]
+        if batched and shape == out_shape and dtype == out_dtype:
+            pairs.append((idx, 1 + k))
+    return tuple(pairs)
+
+
+def _store_dtype(dtype):
+    return jnp.int8 if dtype == jnp.bool_ else dtype
+
+
+def _kernel_body(closed, leaves_meta, out_meta, n_robots, block):
+    from jax.experimental import pallas as pl
+    from jax.experimental.pallas import triton as plt
+
+    n_in = len(leaves_meta)
+
+    def kernel(*refs):
+        in_refs, out_refs = refs[:n_in], refs[n_in:]
+        start = pl.program_id(0) * block
+        rows = pl.ds(start, block)
+        mask = start + jnp.arange(block) < n_robots
+        lane_shape = (block,)
+        args = []
+        for ref, (shape, batched, dtype) in zip(in_refs, leaves_meta):
+            if batched:
+                entry = lambda idx, ref=ref: plt.load(ref.at[(rows,) + tuple(jnp.int32(i) for i in idx)], mask=mask,  # noqa: E731
+                                                      other=0)
+            else:
+                entry = lambda idx, ref=ref: jnp.broadcast_to(ref[tuple(jnp.int32(i) for i in idx)] if idx  # noqa: E731
+                                                              else ref[...], lane_shape)
+            args.append(lanes.lanes_of(np.empty(shape), entry))
+        outs = lanes.evaluate(closed, *args, lane_shape=lane_shape)
+        for ref, obj, (shape, dtype) in zip(out_refs, outs, out_meta):
+            for idx, lane in lanes.from_lanes(obj, lane_shape, _store_dtype(dtype)):
+                plt.store(ref.at[(rows,) + tuple(jnp.int32(i) for i in idx)], lane, mask=mask)
+
+    return kernel
+
+
+def _pallas_forward(closed, leaves_meta, out_meta, n_robots, block, interpret, aliases, values):
+    from jax.experimental import pallas as pl
+
+    out_shape = [jax.ShapeDtypeStruct((n_robots,) + shape, _store_dtype(dtype)) for shape, dtype in out_meta]
+    call = pl.pallas_call(_kernel_body(closed, leaves_meta, out_meta, n_robots, block), out_shape=out_shape,
+                          grid=(pl.cdiv(n_robots, block),), in_specs=[pl.no_block_spec] * len(values),
+                          out_specs=[pl.no_block_spec] * len(out_shape), interpret=interpret,
+                          input_output_aliases=dict(aliases), name="impedax_fused_step")
+    outs = call(*values)
+    return [o.astype(jnp.bool_) if dtype == jnp.bool_ else o for o, (_, dtype) in zip(outs, out_meta)]
+
+
+def _forward(closed, leaves_meta, out_meta, n_robots, block, impl, static):
+    """The fused program on the flat input leaves (``(n_robots, *shape)`` or unbatched): a ``custom_vmap``
+    function, so that under ``jax.vmap`` (the envs of a simulation, each with its arms) the mapped axis joins the
+    robot axis and one kernel runs for all of them (Pallas' own batching rule would launch a program per mapped
+    element instead)."""
+    @jax.custom_batching.custom_vmap
+    def call(*vals):
+        if impl == "lanes":
+            return _lanes_forward(closed, leaves_meta, out_meta, n_robots, vals)
+        return _pallas_forward(closed, leaves_meta, out_meta, n_robots, block, impl == "interpret",
+                               _state_aliases(static, leaves_meta, out_meta), vals)
+
+    @call.def_vmap
+    def _rule(axis_size, in_batched, *vals):
+        total = axis_size * n_robots
+        new_vals, new_meta = [], []
+        for v, mapped, (shape, batched, dtype) in zip(vals, in_batched, leaves_meta):
+            if not (mapped or batched):
+                new_vals.append(v)
+                new_meta.append((shape, False, dtype))
+                continue
+            if batched and not mapped and n_robots == 1:  # one robot per mapped call: shared by all (no copy)
+                new_vals.append(v.reshape(shape))
+                new_meta.append((shape, False, dtype))
+                continue
+            if mapped and not batched:
+                v = jnp.broadcast_to(v[:, None], (axis_size, n_robots) + shape)
+            elif batched and not mapped:
+                v = jnp.broadcast_to(v[None], (axis_size, n_robots) + shape)
+            new_vals.append(v.reshape((total,) + shape))
+            new_meta.append((shape, True, dtype))
+        outs = _forward(closed, tuple(new_meta), out_meta, total, block, impl, static)(*new_vals)
+        return [o.reshape((axis_size, n_robots) + shape) for o, (shape, _) in zip(outs, out_meta)], [True] * len(outs)
+
+    return call
+
+
+def _lanes_forward(closed, leaves_meta, out_meta, n_robots, values):
+    """The lane program over the whole batch with ``jnp`` (no Pallas): each lane a (B,) array."""
+    lane_shape = (n_robots,)
+    args = []
+    for x, (shape, batched, dtype) in zip(values, leaves_meta):
+        if batched:
+            entry = lambda idx, x=x: x[(slice(None),) + idx]  # noqa: E731
+        else:
+            entry = lambda idx, x=x: jnp.broadcast_to(x[idx], lane_shape)  # noqa: E731
+        args.append(lanes.lanes_of(np.empty(shape), entry))
+    outs = lanes.evaluate(closed, *args, lane_shape=lane_shape)
+    res = []
+    for obj, (shape, dtype) in zip(outs, out_meta):
+        ls = [lane for _, lane in lanes.from_lanes(obj, lane_shape, dtype)]
+        res.append(jnp.stack(ls, axis=-1).reshape((n_robots,) + shape) if shape else ls[0])
+    return res
+
+
+IMPLS = ("pallas", "interpret", "lanes")
+
+
+def step(config: ControllerConfig, state, measurement, command, filters=None, *, block: int = BLOCK,
+         impl: Optional[str] = None):
+    """:func:`impedax.step` fused into one kernel per call on a GPU: ``(tau, new_state, info)``, the same values.
+
+    Args as :func:`impedax.step` (the same checks: shapes on every call, values inside). ``block``: robots per
+    kernel program (a power of two). ``impl``: ``"pallas"`` (the kernel; GPUs), ``"lanes"`` (the same lane
+    program with ``jnp`` over the whole batch: XLA's kernels), ``"interpret"`` (the kernel in Pallas'
+    interpreter: any platform, slow, for tests), ``None`` (default): ``"pallas"`` on a GPU, ``"lanes"``
+    elsewhere. Derivatives are :func:`impedax.step`'s (see the module docstring).
+    """
+    if not supported(config):
+        raise ValueError(f"impedax.fused.step: nullspace={config.nullspace!r}, exact_solver={config.exact_solver!r} "
+                         "has no fused form (it needs an SVD or eigendecomposition); use nullspace='damped' or "
+                         "nullspace='exact' with exact_solver='cholesky', or impedax.step")
+    if block < 1 or block & (block - 1):
+        raise ValueError(f"impedax.fused.step: block must be a power of two, got {block}")
+    batch = check_step_inputs(config, state, measurement, command, filters)
+    leaves, static = _split_inputs(state, measurement, command, filters)
+    values = [x for x, _, _ in leaves]
+    avals = tuple((shape, jnp.dtype(x.dtype)) for x, shape, _ in leaves)
+    closed, out_tree, out_avals = _traced(config, static, avals)
+    n = int(np.prod(batch, dtype=int)) if batch else 1
+    leaves_meta = tuple((shape, batched, jnp.dtype(x.dtype)) for x, shape, batched in leaves)
+    out_meta = tuple((tuple(a.shape), jnp.dtype(a.dtype)) for a in out_avals)
+    flat_values = [x.reshape((n,) + shape) if batched else x for x, shape, batched in leaves]
+    if impl is None:
+        impl = "pallas" if jax.default_backend() in ("gpu", "cuda", "rocm") else "lanes"
+    if impl not in IMPLS:
+        raise ValueError(f"impedax.fused.step: impl must be one of {IMPLS} or None, got {impl!r}")
+
+    def reference(*vals):
+        s, m, c, f = _rebuild(static, [v.reshape(batch + meta[0]) if meta[1] else v
+                                       for v, meta in zip(vals, leaves_meta)])
+        out = _ctl._step_compiled(config, s, m, c, f)
+        return [o.reshape((n,) + meta[0]) for o, meta in zip(jax.tree_util.tree_leaves(out), out_meta)]
+
+    forward = _forward(closed, leaves_meta, out_meta, n, block, impl, static)
+
+    @jax.custom_jvp
+    def fused(*vals):
+        return forward(*vals)
+
+    @fused.defjvp
+    def _fused_jvp(primals, tangents):
+        return jax.jvp(reference, primals, tangents)
+
+    outs = fused(*flat_values)
+    outs = [o.reshape(batch + meta[0]) for o, meta in zip(outs, out_meta)]
+    return jax.tree_util.tree_unflatten(out_tree, outs)
