@@ -118,21 +118,49 @@ def _store_dtype(dtype):
     return jnp.int8 if dtype == jnp.bool_ else dtype
 
 
-def _kernel_body(closed, leaves_meta, out_meta, n_robots, block):
+def _input_plan(leaves_meta, aliases):
+    """How the kernel receives each input leaf: ``(plan, groups)``. The state fields written in place and the
+    unbatched leaves are kernel operands of their own; every other batched leaf is a column range of one packed
+    ``(n_robots, K)`` operand per dtype, so that XLA computes all of them (the measurement, the command) in one
+    concatenating kernel instead of one kernel per field. ``plan[i] = (operand, column offset or None)``;
+    ``groups``: per packed operand, its dtype and its ``(leaf, offset)`` members."""
+    aliased = {i for i, _ in aliases}
+    plan, groups, operand = [None] * len(leaves_meta), {}, 0
+    for i, (shape, batched, dtype) in enumerate(leaves_meta):
+        if batched and i not in aliased:
+            members = groups.setdefault(jnp.dtype(dtype), [])
+            offset = sum(int(np.prod(leaves_meta[j][0], dtype=int)) for j, _ in members)
+            members.append((i, offset))
+        else:
+            plan[i] = (operand, None)
+            operand += 1
+    packed = []
+    for dtype, members in groups.items():
+        for i, offset in members:
+            plan[i] = (operand, offset)
+        packed.append((dtype, members))
+        operand += 1
+    return tuple(plan), tuple(packed)
+
+
+def _kernel_body(closed, leaves_meta, plan, n_operands, out_meta, n_robots, block):
     from jax.experimental import pallas as pl
     from jax.experimental.pallas import triton as plt
 
-    n_in = len(leaves_meta)
-
     def kernel(*refs):
-        in_refs, out_refs = refs[:n_in], refs[n_in:]
+        in_refs, out_refs = refs[:n_operands], refs[n_operands:]
         start = pl.program_id(0) * block
         rows = pl.ds(start, block)
         mask = start + jnp.arange(block) < n_robots
         lane_shape = (block,)
         args = []
-        for ref, (shape, batched, dtype) in zip(in_refs, leaves_meta):
-            if batched:
+        for (shape, batched, dtype), (operand, offset) in zip(leaves_meta, plan):
+            ref = in_refs[operand]
+            if offset is not None:  # a column range of a packed operand
+                entry = lambda idx, ref=ref, offset=offset, shape=shape: plt.load(  # noqa: E731
+                    ref.at[rows, jnp.int32(offset + int(np.ravel_multi_index(idx, shape)) if idx else offset)],
+                    mask=mask, other=0)
+            elif batched:
                 entry = lambda idx, ref=ref: plt.load(ref.at[(rows,) + tuple(jnp.int32(i) for i in idx)], mask=mask,  # noqa: E731
                                                       other=0)
             else:
@@ -147,15 +175,33 @@ def _kernel_body(closed, leaves_meta, out_meta, n_robots, block):
     return kernel
 
 
+def _triton_params(block: int):
+    """One robot per GPU thread: ``block / 32`` warps (at least one)."""
+    from jax.experimental.pallas import triton as plt
+
+    return plt.CompilerParams(num_warps=max(1, block // 32), num_stages=1)
+
+
 def _pallas_forward(closed, leaves_meta, out_meta, n_robots, block, interpret, aliases, values):
     from jax.experimental import pallas as pl
 
+    plan, packed = _input_plan(leaves_meta, aliases)
+    operands = [None] * (len(plan) - sum(len(m) for _, m in packed) + len(packed))
+    for i, (operand, offset) in enumerate(plan):
+        if offset is None:
+            operands[operand] = values[i]
+    first_packed = len(operands) - len(packed)
+    for g, (dtype, members) in enumerate(packed):
+        operands[first_packed + g] = jnp.concatenate([values[i].reshape(n_robots, -1).astype(dtype)
+                                                      for i, _ in members], axis=1)
+    operand_aliases = {plan[i][0]: o for i, o in aliases}
     out_shape = [jax.ShapeDtypeStruct((n_robots,) + shape, _store_dtype(dtype)) for shape, dtype in out_meta]
-    call = pl.pallas_call(_kernel_body(closed, leaves_meta, out_meta, n_robots, block), out_shape=out_shape,
-                          grid=(pl.cdiv(n_robots, block),), in_specs=[pl.no_block_spec] * len(values),
-                          out_specs=[pl.no_block_spec] * len(out_shape), interpret=interpret,
-                          input_output_aliases=dict(aliases), name="impedax_fused_step")
-    outs = call(*values)
+    call = pl.pallas_call(_kernel_body(closed, leaves_meta, plan, len(operands), out_meta, n_robots, block),
+                          out_shape=out_shape, grid=(pl.cdiv(n_robots, block),),
+                          in_specs=[pl.no_block_spec] * len(operands), out_specs=[pl.no_block_spec] * len(out_shape),
+                          interpret=interpret, input_output_aliases=operand_aliases, name="impedax_fused_step",
+                          compiler_params=None if interpret else _triton_params(block))
+    outs = call(*operands)
     return [o.astype(jnp.bool_) if dtype == jnp.bool_ else o for o, (_, dtype) in zip(outs, out_meta)]
 
 

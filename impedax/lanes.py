@@ -64,11 +64,19 @@ def _bind_entries(prim, vals, params, lane_shape):
     return prim.bind(*[_as_lane(v, lane_shape) for v in vals], **params)
 
 
+#: constant lanes of the evaluation in progress, one per value and dtype (a constant used many times is splat once)
+_SPLATS: list = []
+
+
 def _as_lane(v, lane_shape):
     if is_lane(v):
         return v
     c = np.asarray(v)
-    return jnp.full(lane_shape, c, dtype=c.dtype)
+    key = (c.dtype.str, c.tobytes(), tuple(lane_shape))
+    cache = _SPLATS[-1] if _SPLATS else {}
+    if key not in cache:
+        cache[key] = jnp.full(lane_shape, c, dtype=c.dtype)
+    return cache[key]
 
 
 def _elementwise(prim, args, params, lane_shape):
@@ -240,7 +248,11 @@ def evaluate(closed: jcore.ClosedJaxpr, *args: np.ndarray, lane_shape) -> list:
     for v, a in zip(closed.jaxpr.invars, args):
         if tuple(a.shape) != tuple(v.aval.shape):
             raise ValueError(f"lanes.evaluate: argument of shape {a.shape} for a variable of shape {v.aval.shape}")
-    return _eval(closed, list(args), lane_shape)
+    _SPLATS.append({})
+    try:
+        return _eval(closed, list(args), lane_shape)
+    finally:
+        _SPLATS.pop()
 
 
 def lanes_of(x, entry: Callable) -> np.ndarray:
