@@ -145,6 +145,12 @@ def mjx_rows(a, info):
                 continue
             first, best = _timed_call(fn, a.repeat)
             res[name] = dict(compile_and_first_s=first, wall_s=best, env_steps_per_s=B * n_steps / best)
+        if "impedax" in res and "impedax-fused" in res:  # the same closed loop: the final joint positions agree
+            import numpy as np
+
+            qx, qf = (np.asarray(variants[v]().physics.qpos) for v in ("impedax", "impedax-fused"))
+            res["impedax-fused"]["max_abs_qpos_vs_impedax"] = float(np.max(np.abs(qf - qx)))
+            res["impedax-fused"]["finite"] = bool(np.all(np.isfinite(qf)))
         base = res["physics"]["env_steps_per_s"]
         for name, r in res.items():
             row = dict(backend="mjx", variant=name, batch=B, steps=n_steps, **r,

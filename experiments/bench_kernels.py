@@ -56,6 +56,7 @@ from __future__ import annotations
 import os
 import re
 import sys
+import time
 from collections import Counter
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
@@ -617,8 +618,10 @@ def measure(case: str, batch: int, impl: str = "current", time_steps: int = 0, u
     options = CPU_DEFAULT_OPTIONS if target is None and jax.default_backend() == "cpu" else None
     with use_impl(impl):
         f, args, scan = build_case(case, batch)
+        t0 = time.perf_counter()
         compiled = target_compile(f, args, target, options)
-        row = dict(case=case, impl=impl, batch=batch, **count_kernels(compiled.as_text()))
+        compile_s = time.perf_counter() - t0
+        row = dict(case=case, impl=impl, batch=batch, **count_kernels(compiled.as_text()), compile_s=compile_s)
         if target is not None:
             row["target"] = target
         if per_step:

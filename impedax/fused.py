@@ -16,6 +16,11 @@ evaluation, black-box tuning, a rollout under ``jax.lax.stop_gradient``) the ker
 Platforms: the kernel is compiled by Pallas' Triton backend for NVIDIA (and AMD) GPUs. Elsewhere the default
 evaluates the same lane program with ``jnp`` over the whole batch (``impl="lanes"``: elementwise XLA code), and
 ``impl="interpret"`` runs the kernel in Pallas' interpreter (for tests: slow).
+Compilation: the step is ~3 000 scalar operations per robot, and Triton's compile time grows faster than
+linearly in a kernel's length (measured deviceless on a 2-core CPU: ~50 s for the step; 2 / 10 / 37 s for
+500 / 1 500 / 3 000 operations of a synthetic kernel); JAX's persistent compilation cache
+(:mod:`impedax.compile_cache`, the CLI's ``--compile-cache``) keeps the compiled kernel between runs.
+
 Supported configs: the projectors without a decomposition (``nullspace="damped"``, or ``"exact"`` with
 ``exact_solver="cholesky"``); the SVD and the eigendecomposition of the others have no scalar form here
 (``ValueError``).
@@ -36,10 +41,12 @@ from impedax.config import ControllerConfig
 from impedax.types import CORE_NDIM
 from impedax.validation import check_step_inputs
 
-__all__ = ["step", "supported", "BLOCK"]
+__all__ = ["step", "supported", "BLOCK", "IMPLS"]
 
 #: Robots per kernel program (one lane each; a power of two, as Triton's blocks).
 BLOCK = 128
+#: Ways to run the fused step (:func:`step`'s ``impl``).
+IMPLS = ("pallas", "interpret", "lanes")
 
 
 def supported(config: ControllerConfig) -> bool:
@@ -260,9 +267,6 @@ def _lanes_forward(closed, leaves_meta, out_meta, n_robots, values):
     return res
 
 
-IMPLS = ("pallas", "interpret", "lanes")
-
-
 def step(config: ControllerConfig, state, measurement, command, filters=None, *, block: int = BLOCK,
          impl: Optional[str] = None):
     """:func:`impedax.step` fused into one kernel per call on a GPU: ``(tau, new_state, info)``, the same values.
@@ -281,7 +285,6 @@ def step(config: ControllerConfig, state, measurement, command, filters=None, *,
         raise ValueError(f"impedax.fused.step: block must be a power of two, got {block}")
     batch = check_step_inputs(config, state, measurement, command, filters)
     leaves, static = _split_inputs(state, measurement, command, filters)
-    values = [x for x, _, _ in leaves]
     avals = tuple((shape, jnp.dtype(x.dtype)) for x, shape, _ in leaves)
     closed, out_tree, out_avals = _traced(config, static, avals)
     n = int(np.prod(batch, dtype=int)) if batch else 1

@@ -26,7 +26,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))  # tests/reference_impl
 # ones filling the gaps at the end (xdist's default queues by number of tests: the few-test, long notebooks and
 # distributed files came late). Files not listed keep their order.
 LONGEST_FIRST = ["test_sim.py", "test_tuning.py", "test_notebooks.py", "test_diagnostics.py", "test_constraint_grad.py",
-                 "test_cli.py", "test_controller.py", "test_tree_grad.py", "test_kernels.py", "test_distributed.py",
+                 "test_fused.py", "test_cli.py", "test_controller.py", "test_tree_grad.py", "test_kernels.py", "test_distributed.py",
                  "test_measure.py", "test_kinematics.py"]
 
 

@@ -183,14 +183,16 @@ def test_lanes_refuses_what_has_no_scalar_form():
 
 def test_vmap_joins_the_robot_axis_in_one_kernel():
     """The envs of a simulation: ``vmap`` over 3 envs of 2 arms each, the command shared by the envs (not mapped):
-    one kernel for the 6 robots (``custom_vmap``), not a program per env, and ``impedax.step``'s values."""
+    one kernel for the 6 robots (``custom_vmap``: the same rule for both implementations), not a program per env,
+    and ``impedax.step``'s values."""
     cfg = CONFIGS["sim-default"]
     s, m, c = _inputs(cfg, batch=(3, 2))
     c = jax.tree_util.tree_map(lambda x: x[0], c)
     axes = (0, 0, None)
-    fn = jax.vmap(lambda s, m, c: fused.step(cfg, s, m, c, block=4, impl="interpret"), in_axes=axes)
-    _assert_same(jax.jit(fn)(s, m, c), jax.vmap(lambda s, m, c: ix.step(cfg, s, m, c), in_axes=axes)(s, m, c))
-    text = str(jax.make_jaxpr(fn)(s, m, c))
+    fn = {impl: jax.vmap(lambda s, m, c, impl=impl: fused.step(cfg, s, m, c, block=4, impl=impl), in_axes=axes)
+          for impl in ("lanes", "pallas")}
+    _assert_same(jax.jit(fn["lanes"])(s, m, c), jax.vmap(lambda s, m, c: ix.step(cfg, s, m, c), in_axes=axes)(s, m, c))
+    text = str(jax.make_jaxpr(fn["pallas"])(s, m, c))  # traced, not compiled (no GPU here)
     assert text.count("pallas_call[") == 1 and "grid=(2,)" in text.replace(" ", "")
 
 
