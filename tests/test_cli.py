@@ -60,6 +60,8 @@ def test_dynamics_grad_choices_are_the_backends():
     (["tune", "--task", "wipe", "--dynamics-grad", "tree"], "--dynamics-grad tree: dynamics_grad='tree' cannot model: contacts"),
     (["tune", "--task", "reach", "--continuous-force"], "--continuous-force is for a contact task"),
     (["demo", "--delta-tau-max", "0"], "--delta-tau-max: expected a finite number > 0"),
+    (["demo", "--controller-kernel", "fused", "--nullspace", "dynamic"], "--controller-kernel fused needs"),
+    (["demo", "--controller-kernel", "pallas"], "invalid choice: 'pallas'"),
 ])
 def test_bad_arguments_exit_2(argv, msg, capsys):
     assert cli.main(argv) == 2
@@ -201,6 +203,22 @@ def test_demo_hold_with_force_prints_hookes_law(tmp_path, capsys):
     recorded = json.loads((tmp_path / "metrics.json").read_text())["per_env"]["final_displacement"][0]
     assert abs(got - recorded) < 1e-6
     assert abs(recorded / f_over_k - 1.0) < 0.03, (recorded, f_over_k)  # settled at F/K
+
+
+def test_demo_with_the_fused_controller_kernel(tmp_path, monkeypatch):
+    """``--controller-kernel fused``: the env runs ``impedax.fused.step`` and ends where the default one does."""
+    from impedax import fused
+
+    calls, real = [], fused.step
+    monkeypatch.setattr(fused, "step", lambda *a, **k: calls.append(1) or real(*a, **k))
+    errs = {}
+    for kernel in ("xla", "fused"):
+        out = tmp_path / kernel
+        assert cli.main(["demo", "--backend", "mujoco", "--envs", "2", "--steps", "300", "--controller-kernel", kernel,
+                         "--out", str(out)]) == 0
+        errs[kernel] = json.loads((out / "metrics.json").read_text())["per_env"]["final_position_error"]
+        assert bool(calls) == (kernel == "fused")
+    np.testing.assert_allclose(errs["fused"], errs["xla"], rtol=1e-3, atol=1e-6)
 
 
 def test_runtime_failure_exit_1(tmp_path, monkeypatch, capsys):

@@ -124,6 +124,9 @@ def _add_sim(p: argparse.ArgumentParser, envs_help: str, steps: int, task: str =
     c.add_argument("--nullspace-stiffness", type=_nonneg_float, default=None, help="[Nm/rad] (default 10)")
     c.add_argument("--nullspace", choices=("damped", "exact", "dynamic"), default="exact",
                    help="nullspace projector (damped: the reference library's; leaks into the task space)")
+    c.add_argument("--controller-kernel", choices=("xla", "fused"), default="xla",
+                   help="how the control step is compiled: xla (impedax.step) or fused (impedax.fused: one Pallas "
+                        "kernel per step for all envs on a GPU; needs --nullspace damped or exact)")
     c.add_argument("--filter", type=_filter_param, default=0.999,
                    help="filter parameter of pose, stiffness, nullspace and wrench (fraction of a step change "
                         "reached after 1 s; the reference's default is 0.1)")

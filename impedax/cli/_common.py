@@ -100,8 +100,14 @@ def make_env(args, backend: str):
     """Robot and :class:`impedax.sim.Env` from the simulation/controller flags."""
     from impedax import sim
 
+    from impedax import fused
+
     robot, task, cfg, rnd = make_setup(args)
-    return robot, sim.Env(robot, cfg, task=task, backend=backend, randomization=rnd)
+    kernel = getattr(args, "controller_kernel", "xla")
+    if kernel == "fused" and not fused.supported(cfg):
+        raise UsageError(f"--controller-kernel fused needs --nullspace damped or exact, not {args.nullspace!r} "
+                         "(its projector has no one-kernel form)")
+    return robot, sim.Env(robot, cfg, task=task, backend=backend, randomization=rnd, controller_kernel=kernel)
 
 
 def _pieces(n_steps: int) -> int:
