@@ -125,12 +125,17 @@ def _store_dtype(dtype):
     return jnp.int8 if dtype == jnp.bool_ else dtype
 
 
+def _pow2(k: int) -> int:
+    return 1 << max(0, (k - 1).bit_length())
+
+
 def _input_plan(leaves_meta, aliases):
     """How the kernel receives each input leaf: ``(plan, groups)``. The state fields written in place and the
     unbatched leaves are kernel operands of their own; every other batched leaf is a column range of one packed
-    ``(n_robots, K)`` operand per dtype, so that XLA computes all of them (the measurement, the command) in one
-    concatenating kernel instead of one kernel per field. ``plan[i] = (operand, column offset or None)``;
-    ``groups``: per packed operand, its dtype and its ``(leaf, offset)`` members."""
+    ``(n_robots, K)`` operand per dtype (K a power of two, zero-padded), so that XLA computes all of them (the
+    measurement, the command) in one concatenating kernel instead of one kernel per field, and the kernel reads
+    them as one tile. ``plan[i] = (operand, column offset or None)``; ``groups``: per packed operand, its dtype,
+    its ``(leaf, offset)`` members and its width K."""
     aliased = {i for i, _ in aliases}
     plan, groups, operand = [None] * len(leaves_meta), {}, 0
     for i, (shape, batched, dtype) in enumerate(leaves_meta):
@@ -145,14 +150,78 @@ def _input_plan(leaves_meta, aliases):
     for dtype, members in groups.items():
         for i, offset in members:
             plan[i] = (operand, offset)
-        packed.append((dtype, members))
+        last, last_offset = members[-1]
+        packed.append((dtype, members, _pow2(last_offset + int(np.prod(leaves_meta[last][0], dtype=int)))))
         operand += 1
     return tuple(plan), tuple(packed)
 
 
-def _kernel_body(closed, leaves_meta, plan, n_operands, out_meta, n_robots, block):
+def _output_plan(out_meta, aliases):
+    """The kernel's outputs: the state fields written in place are outputs of their own, every other output is a
+    column range of one packed ``(n_robots, K)`` output per stored dtype (K a power of two): ``(plan, groups)`` as
+    :func:`_input_plan`, for the outputs."""
+    own = {o for _, o in aliases}
+    plan, groups, operand = [None] * len(out_meta), {}, 0
+    for i, (shape, dtype) in enumerate(out_meta):
+        if i in own:
+            plan[i] = (operand, None)
+            operand += 1
+        else:
+            members = groups.setdefault(jnp.dtype(_store_dtype(dtype)), [])
+            offset = sum(int(np.prod(out_meta[j][0], dtype=int)) for j, _ in members)
+            members.append((i, offset))
+    packed = []
+    for dtype, members in groups.items():
+        for i, offset in members:
+            plan[i] = (operand, offset)
+        last, last_offset = members[-1]
+        packed.append((dtype, members, _pow2(last_offset + int(np.prod(out_meta[last][0], dtype=int)))))
+        operand += 1
+    return tuple(plan), tuple(packed)
+
+
+def _columns(tile, width):
+    """The ``width`` columns (each ``(block,)``) of a ``(block, width)`` tile, width a power of two (a split the
+    Triton lowering keeps in registers; Triton has no slicing of a value)."""
+    return [jnp.squeeze(c, 1) for c in jnp.split(tile, width, axis=1)] if width > 1 else [tile[:, 0]]
+
+
+def _tile(columns):
+    """The ``(block, K)`` tile of K (a power of two) ``(block,)`` columns: pairs joined on a new last axis and
+    transposed into place (the Triton lowering supports two-way joins only), the inverse of :func:`_columns`."""
+    parts = [c[:, None] for c in columns]
+    while len(parts) > 1:
+        parts = [jnp.transpose(jnp.stack([a, b], axis=-1), (0, 2, 1)).reshape(a.shape[0], 2 * a.shape[1])
+                 for a, b in zip(parts[0::2], parts[1::2])]
+    return parts[0]
+
+
+def _load_rows(plt, pl, ref, rows, mask, block, k):
+    """The k columns of a ``(n, k)`` operand's rows ``rows``: one load of a ``(block, 2^j >= k)`` tile, the rows
+    past the batch and the columns past k masked."""
+    width = _pow2(k)
+    tile_mask = mask[:, None] & (jnp.arange(width) < k)[None, :]
+    tile = plt.load(ref.at[rows, pl.ds(jnp.int32(0), width)], mask=tile_mask, other=0)
+    return _columns(tile, width)[:k]
+
+
+def _store_rows(plt, pl, ref, rows, mask, block, lanes_k):
+    """Store k ``(block,)`` columns into a ``(n, k)`` output's rows ``rows`` as one masked tile."""
+    k = len(lanes_k)
+    width = _pow2(k)
+    cols = list(lanes_k) + [jnp.zeros_like(lanes_k[0])] * (width - k)
+    tile_mask = mask[:, None] & (jnp.arange(width) < k)[None, :]
+    plt.store(ref.at[rows, pl.ds(jnp.int32(0), width)], _tile(cols), mask=tile_mask)
+
+
+def _kernel_body(closed, leaves_meta, plan, packed, n_operands, out_meta, out_plan, out_packed, n_robots, block):
+    """The kernel: per program, ``block`` robots' inputs read (a packed operand as one tile, the other operands
+    entry by entry), the lane program, the outputs written (packed outputs as one tile each)."""
     from jax.experimental import pallas as pl
     from jax.experimental.pallas import triton as plt
+
+    first_packed = n_operands - len(packed)
+    first_out_packed = sum(1 for _, offset in out_plan if offset is None)
 
     def kernel(*refs):
         in_refs, out_refs = refs[:n_operands], refs[n_operands:]
@@ -160,13 +229,21 @@ def _kernel_body(closed, leaves_meta, plan, n_operands, out_meta, n_robots, bloc
         rows = pl.ds(start, block)
         mask = start + jnp.arange(block) < n_robots
         lane_shape = (block,)
+        tiles = {}
+        for g, (_, _, width) in enumerate(packed):
+            tile = plt.load(in_refs[first_packed + g].at[rows, pl.ds(jnp.int32(0), width)], mask=jnp.broadcast_to(mask[:, None], (block, width)),
+                            other=0)
+            tiles[first_packed + g] = _columns(tile, width)
         args = []
         for (shape, batched, dtype), (operand, offset) in zip(leaves_meta, plan):
             ref = in_refs[operand]
             if offset is not None:  # a column range of a packed operand
-                entry = lambda idx, ref=ref, offset=offset, shape=shape: plt.load(  # noqa: E731
-                    ref.at[rows, jnp.int32(offset + int(np.ravel_multi_index(idx, shape)) if idx else offset)],
-                    mask=mask, other=0)
+                cols = tiles[operand]
+                entry = lambda idx, cols=cols, offset=offset, shape=shape: cols[  # noqa: E731
+                    offset + (int(np.ravel_multi_index(idx, shape)) if idx else 0)]
+            elif batched and len(shape) == 1 and shape[0] > 1:  # a row of k entries: one masked tile of 2^j >= k
+                cols = _load_rows(plt, pl, ref, rows, mask, block, shape[0])
+                entry = lambda idx, cols=cols: cols[idx[0]]  # noqa: E731
             elif batched:
                 entry = lambda idx, ref=ref: plt.load(ref.at[(rows,) + tuple(jnp.int32(i) for i in idx)], mask=mask,  # noqa: E731
                                                       other=0)
@@ -175,9 +252,22 @@ def _kernel_body(closed, leaves_meta, plan, n_operands, out_meta, n_robots, bloc
                                                               else ref[...], lane_shape)
             args.append(lanes.lanes_of(np.empty(shape), entry))
         outs = lanes.evaluate(closed, *args, lane_shape=lane_shape)
-        for ref, obj, (shape, dtype) in zip(out_refs, outs, out_meta):
-            for idx, lane in lanes.from_lanes(obj, lane_shape, _store_dtype(dtype)):
-                plt.store(ref.at[(rows,) + tuple(jnp.int32(i) for i in idx)], lane, mask=mask)
+        columns = {g: {} for g in range(len(out_packed))}
+        for obj, (shape, dtype), (operand, offset) in zip(outs, out_meta, out_plan):
+            entries = lanes.from_lanes(obj, lane_shape, _store_dtype(dtype))
+            if offset is None and len(shape) == 1 and shape[0] > 1:
+                _store_rows(plt, pl, out_refs[operand], rows, mask, block, [lane for _, lane in entries])
+                continue
+            for idx, lane in entries:
+                if offset is None:
+                    plt.store(out_refs[operand].at[(rows,) + tuple(jnp.int32(i) for i in idx)], lane, mask=mask)
+                else:
+                    k = offset + (int(np.ravel_multi_index(idx, shape)) if idx else 0)
+                    columns[operand - first_out_packed][k] = lane
+        for g, (dtype, _, width) in enumerate(out_packed):
+            cols = [columns[g].get(k, jnp.zeros(lane_shape, dtype)) for k in range(width)]
+            plt.store(out_refs[first_out_packed + g].at[rows, pl.ds(jnp.int32(0), width)], _tile(cols),
+                      mask=jnp.broadcast_to(mask[:, None], (block, width)))
 
     return kernel
 
@@ -193,23 +283,42 @@ def _pallas_forward(closed, leaves_meta, out_meta, n_robots, block, interpret, a
     from jax.experimental import pallas as pl
 
     plan, packed = _input_plan(leaves_meta, aliases)
-    operands = [None] * (len(plan) - sum(len(m) for _, m in packed) + len(packed))
+    operands = [None] * (len(plan) - sum(len(m) for _, m, _ in packed) + len(packed))
     for i, (operand, offset) in enumerate(plan):
         if offset is None:
             operands[operand] = values[i]
     first_packed = len(operands) - len(packed)
-    for g, (dtype, members) in enumerate(packed):
-        operands[first_packed + g] = jnp.concatenate([values[i].reshape(n_robots, -1).astype(dtype)
-                                                      for i, _ in members], axis=1)
-    operand_aliases = {plan[i][0]: o for i, o in aliases}
-    out_shape = [jax.ShapeDtypeStruct((n_robots,) + shape, _store_dtype(dtype)) for shape, dtype in out_meta]
-    call = pl.pallas_call(_kernel_body(closed, leaves_meta, plan, len(operands), out_meta, n_robots, block),
+    for g, (dtype, members, width) in enumerate(packed):
+        cols = [values[i].reshape(n_robots, -1).astype(dtype) for i, _ in members]
+        used = sum(c.shape[1] for c in cols)
+        if width > used:
+            cols.append(jnp.zeros((n_robots, width - used), dtype))
+        operands[first_packed + g] = jnp.concatenate(cols, axis=1)
+    out_plan, out_packed = _output_plan(out_meta, aliases)
+    n_own = sum(1 for _, off in out_plan if off is None)
+    out_shape = [None] * (n_own + len(out_packed))
+    for i, ((shape, dtype), (operand, offset)) in enumerate(zip(out_meta, out_plan)):
+        if offset is None:
+            out_shape[operand] = jax.ShapeDtypeStruct((n_robots,) + shape, _store_dtype(dtype))
+    for g, (dtype, _, width) in enumerate(out_packed):
+        out_shape[n_own + g] = jax.ShapeDtypeStruct((n_robots, width), dtype)
+    operand_aliases = {plan[i][0]: out_plan[o][0] for i, o in aliases}
+    call = pl.pallas_call(_kernel_body(closed, leaves_meta, plan, packed, len(operands), out_meta, out_plan,
+                                       out_packed, n_robots, block),
                           out_shape=out_shape, grid=(pl.cdiv(n_robots, block),),
                           in_specs=[pl.no_block_spec] * len(operands), out_specs=[pl.no_block_spec] * len(out_shape),
                           interpret=interpret, input_output_aliases=operand_aliases, name="impedax_fused_step",
                           compiler_params=None if interpret else _triton_params(block))
-    outs = call(*operands)
-    return [o.astype(jnp.bool_) if dtype == jnp.bool_ else o for o, (_, dtype) in zip(outs, out_meta)]
+    raw = call(*operands)
+    outs = []
+    for (shape, dtype), (operand, offset) in zip(out_meta, out_plan):
+        if offset is None:
+            o = raw[operand]
+        else:
+            size = int(np.prod(shape, dtype=int))
+            o = raw[operand][:, offset:offset + size].reshape((n_robots,) + shape)
+        outs.append(o.astype(jnp.bool_) if dtype == jnp.bool_ else o)
+    return outs
 
 
 def _forward(closed, leaves_meta, out_meta, n_robots, block, impl, static):
