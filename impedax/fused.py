@@ -16,9 +16,10 @@ evaluation, black-box tuning, a rollout under ``jax.lax.stop_gradient``) the ker
 Platforms: the kernel is compiled by Pallas' Triton backend for NVIDIA (and AMD) GPUs. Elsewhere the default
 evaluates the same lane program with ``jnp`` over the whole batch (``impl="lanes"``: elementwise XLA code), and
 ``impl="interpret"`` runs the kernel in Pallas' interpreter (for tests: slow).
-Compilation: the step is ~3 000 scalar operations per robot, and Triton's compile time grows faster than
-linearly in a kernel's length (measured deviceless on a 2-core CPU: ~50 s for the step; 2 / 10 / 37 s for
-500 / 1 500 / 3 000 operations of a synthetic kernel); JAX's persistent compilation cache
+Compilation: the step is ~3 000 scalar operations per robot. Triton's compile time grows with (memory
+operations) x (kernel length) (its coalescing pass), so the kernel reads and writes whole tiles, not entries:
+one per packed operand and output, one masked tile per ``(n, k)`` state field (measured deviceless on a 2-core
+CPU: the step 49 s with one memory operation per entry, 11.6 s with tiles). JAX's persistent compilation cache
 (:mod:`impedax.compile_cache`, the CLI's ``--compile-cache``) keeps the compiled kernel between runs.
 
 Supported configs: the projectors without a decomposition (``nullspace="damped"``, or ``"exact"`` with
