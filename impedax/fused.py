@@ -130,55 +130,44 @@ def _pow2(k: int) -> int:
     return 1 << max(0, (k - 1).bit_length())
 
 
-def _input_plan(leaves_meta, aliases):
-    """How the kernel receives each input leaf: ``(plan, groups)``. The state fields written in place and the
-    unbatched leaves are kernel operands of their own; every other batched leaf is a column range of one packed
-    ``(n_robots, K)`` operand per dtype (K a power of two, zero-padded), so that XLA computes all of them (the
-    measurement, the command) in one concatenating kernel instead of one kernel per field, and the kernel reads
-    them as one tile. ``plan[i] = (operand, column offset or None)``; ``groups``: per packed operand, its dtype,
-    its ``(leaf, offset)`` members and its width K."""
-    aliased = {i for i, _ in aliases}
-    plan, groups, operand = [None] * len(leaves_meta), {}, 0
-    for i, (shape, batched, dtype) in enumerate(leaves_meta):
-        if batched and i not in aliased:
-            members = groups.setdefault(jnp.dtype(dtype), [])
-            offset = sum(int(np.prod(leaves_meta[j][0], dtype=int)) for j, _ in members)
-            members.append((i, offset))
-        else:
+def _plan(items):
+    """Operands for entries ``(shape, dtype, own)``: each ``own`` entry an operand of its own, the others column
+    ranges of one packed ``(n_robots, K)`` operand per dtype (K a power of two, zero-padded), numbered after the
+    own ones. Returns ``(plan, packed)``: ``plan[i] = (operand, column offset or None)``; ``packed``: per packed
+    operand, its dtype, its ``(entry, offset)`` members and its width K."""
+    plan, groups, operand = [None] * len(items), {}, 0
+    for i, (shape, dtype, own) in enumerate(items):
+        if own:
             plan[i] = (operand, None)
             operand += 1
+        else:
+            members = groups.setdefault(jnp.dtype(dtype), [])
+            offset = sum(int(np.prod(items[j][0], dtype=int)) for j, _ in members)
+            members.append((i, offset))
     packed = []
     for dtype, members in groups.items():
         for i, offset in members:
             plan[i] = (operand, offset)
         last, last_offset = members[-1]
-        packed.append((dtype, members, _pow2(last_offset + int(np.prod(leaves_meta[last][0], dtype=int)))))
+        packed.append((dtype, members, _pow2(last_offset + int(np.prod(items[last][0], dtype=int)))))
         operand += 1
     return tuple(plan), tuple(packed)
+
+
+def _input_plan(leaves_meta, aliases):
+    """How the kernel receives each input leaf (:func:`_plan`): the state fields written in place and the unbatched
+    leaves are operands of their own; every other batched leaf (the measurement, the command) is a column range of
+    one packed operand per dtype, which XLA computes in one concatenating kernel instead of one kernel per field,
+    and which the kernel reads as one tile."""
+    aliased = {i for i, _ in aliases}
+    return _plan([(shape, dtype, not batched or i in aliased) for i, (shape, batched, dtype) in enumerate(leaves_meta)])
 
 
 def _output_plan(out_meta, aliases):
-    """The kernel's outputs: the state fields written in place are outputs of their own, every other output is a
-    column range of one packed ``(n_robots, K)`` output per stored dtype (K a power of two): ``(plan, groups)`` as
-    :func:`_input_plan`, for the outputs."""
+    """The kernel's outputs (:func:`_plan`): the state fields written in place are outputs of their own, every other
+    output a column range of one packed output per stored dtype."""
     own = {o for _, o in aliases}
-    plan, groups, operand = [None] * len(out_meta), {}, 0
-    for i, (shape, dtype) in enumerate(out_meta):
-        if i in own:
-            plan[i] = (operand, None)
-            operand += 1
-        else:
-            members = groups.setdefault(jnp.dtype(_store_dtype(dtype)), [])
-            offset = sum(int(np.prod(out_meta[j][0], dtype=int)) for j, _ in members)
-            members.append((i, offset))
-    packed = []
-    for dtype, members in groups.items():
-        for i, offset in members:
-            plan[i] = (operand, offset)
-        last, last_offset = members[-1]
-        packed.append((dtype, members, _pow2(last_offset + int(np.prod(out_meta[last][0], dtype=int)))))
-        operand += 1
-    return tuple(plan), tuple(packed)
+    return _plan([(shape, _store_dtype(dtype), i in own) for i, (shape, dtype) in enumerate(out_meta)])
 
 
 def _columns(tile, width):
