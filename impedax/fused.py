@@ -13,9 +13,10 @@ Derivatives (``jax.grad``, ``jax.jvp``) are :func:`impedax.step`'s: the fused st
 rule differentiates the reference, so a differentiated rollout runs the ``jnp`` step and a forward one (policy
 evaluation, black-box tuning, a rollout under ``jax.lax.stop_gradient``) the kernel.
 
-Platforms: the kernel is compiled by Pallas' Triton backend for NVIDIA (and AMD) GPUs. Elsewhere the default
-evaluates the same lane program with ``jnp`` over the whole batch (``impl="lanes"``: elementwise XLA code), and
-``impl="interpret"`` runs the kernel in Pallas' interpreter (for tests: slow).
+Platforms: the kernel is compiled by Pallas' Triton backend for NVIDIA (and AMD) GPUs. Elsewhere the default is
+:func:`impedax.step` itself (on a CPU, XLA's code for it is faster than the lane program: measured 2.8x / 27x at
+1 / 1 024 robots, ``experiments/results/cpu/kernels_lanes_s24``); ``impl="lanes"`` evaluates the lane program with
+``jnp`` over the whole batch and ``impl="interpret"`` runs the kernel in Pallas' interpreter (both for tests).
 Compilation: the step is ~3 000 scalar operations per robot. Triton's compile time grows with (memory
 operations) x (kernel length) (its coalescing pass), so the kernel reads and writes whole tiles, not entries:
 one per packed operand and output, one masked tile per ``(n, k)`` state field (measured deviceless on a 2-core
@@ -47,7 +48,7 @@ __all__ = ["step", "supported", "BLOCK", "IMPLS"]
 #: Robots per kernel program (one lane each; a power of two, as Triton's blocks).
 BLOCK = 128
 #: Ways to run the fused step (:func:`step`'s ``impl``).
-IMPLS = ("pallas", "interpret", "lanes")
+IMPLS = ("pallas", "interpret", "lanes", "xla")
 
 
 def supported(config: ControllerConfig) -> bool:
@@ -372,9 +373,10 @@ def step(config: ControllerConfig, state, measurement, command, filters=None, *,
 
     Args as :func:`impedax.step` (the same checks: shapes on every call, values inside). ``block``: robots per
     kernel program (a power of two). ``impl``: ``"pallas"`` (the kernel; GPUs), ``"lanes"`` (the same lane
-    program with ``jnp`` over the whole batch: XLA's kernels), ``"interpret"`` (the kernel in Pallas'
-    interpreter: any platform, slow, for tests), ``None`` (default): ``"pallas"`` on a GPU, ``"lanes"``
-    elsewhere. Derivatives are :func:`impedax.step`'s (see the module docstring).
+    program with ``jnp`` over the whole batch, for tests: on a CPU 2.8x / 27x slower than :func:`impedax.step`
+    at 1 / 1 024 robots), ``"interpret"`` (the kernel in Pallas' interpreter: any platform, slow, for tests),
+    ``"xla"`` (:func:`impedax.step` itself), ``None`` (default): ``"pallas"`` on a GPU, ``"xla"`` elsewhere.
+    Derivatives are :func:`impedax.step`'s (see the module docstring).
     """
     if not supported(config):
         raise ValueError(f"impedax.fused.step: nullspace={config.nullspace!r}, exact_solver={config.exact_solver!r} "
@@ -391,9 +393,11 @@ def step(config: ControllerConfig, state, measurement, command, filters=None, *,
     out_meta = tuple((tuple(a.shape), jnp.dtype(a.dtype)) for a in out_avals)
     flat_values = [x.reshape((n,) + shape) if batched else x for x, shape, batched in leaves]
     if impl is None:
-        impl = "pallas" if jax.default_backend() in ("gpu", "cuda", "rocm") else "lanes"
+        impl = "pallas" if jax.default_backend() in ("gpu", "cuda", "rocm") else "xla"
     if impl not in IMPLS:
         raise ValueError(f"impedax.fused.step: impl must be one of {IMPLS} or None, got {impl!r}")
+    if impl == "xla":
+        return _ctl._step_compiled(config, state, measurement, command, filters)
 
     def reference(*vals):
         s, m, c, f = _rebuild(static, [v.reshape(batch + meta[0]) if meta[1] else v

@@ -206,11 +206,12 @@ def test_demo_hold_with_force_prints_hookes_law(tmp_path, capsys):
 
 
 def test_demo_with_the_fused_controller_kernel(tmp_path, monkeypatch):
-    """``--controller-kernel fused``: the env runs ``impedax.fused.step`` and ends where the default one does."""
+    """``--controller-kernel fused``: the env runs ``impedax.fused.step`` (its lane program, forced: off a GPU the
+    default is ``impedax.step``) and ends where the default one does."""
     from impedax import fused
 
     calls, real = [], fused.step
-    monkeypatch.setattr(fused, "step", lambda *a, **k: calls.append(1) or real(*a, **k))
+    monkeypatch.setattr(fused, "step", lambda *a, **k: calls.append(1) or real(*a, **{**k, "impl": "lanes"}))
     errs = {}
     for kernel in ("xla", "fused"):
         out = tmp_path / kernel

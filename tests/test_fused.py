@@ -4,7 +4,7 @@ The reference is ``impedax.step`` itself (the law, tested against the reference 
 ``test_controller.py``); float64, so any difference beyond rounding is a bug of the lane program
 (``impedax.lanes``) or of the kernel's loads and stores. The kernel runs in Pallas' interpreter here (no GPU):
 5 robots in programs of 4, so the last program's masked rows are exercised. ``impl="lanes"`` is the same lane
-program as XLA code (the default off a GPU).
+program as XLA code (off a GPU the default is ``impedax.step`` itself, faster there).
 """
 
 import jax
@@ -197,14 +197,15 @@ def test_vmap_joins_the_robot_axis_in_one_kernel():
 
 
 def test_env_with_the_fused_controller_runs_the_same_closed_loop(monkeypatch):
-    """``Env(controller_kernel="fused")``: MuJoCo's C engine in the loop, 2 envs (the lane program here, off a GPU),
-    the same trajectories as the default controller; a config the kernel cannot fuse is refused up front."""
+    """``Env(controller_kernel="fused")``: MuJoCo's C engine in the loop, 2 envs (the lane program, forced: off a GPU
+    the default is ``impedax.step``), the same trajectories as the default controller; a config the kernel cannot
+    fuse is refused up front."""
     import impedax.robots as robots
     import impedax.sim as sim
 
     robot = robots.load("panda")
     calls, real = [], fused.step
-    monkeypatch.setattr(fused, "step", lambda *a, **k: calls.append(1) or real(*a, **k))
+    monkeypatch.setattr(fused, "step", lambda *a, **k: calls.append(1) or real(*a, **{**k, "impl": "lanes"}))
     out = {}
     for kernel in ("xla", "fused"):
         env = sim.Env(robot, task=sim.Reach(), backend="mujoco", controller_kernel=kernel)
@@ -219,3 +220,14 @@ def test_env_with_the_fused_controller_runs_the_same_closed_loop(monkeypatch):
         sim.Env(robot, controller=Env.default_config(N, exact_solver="svd"), controller_kernel="fused")
     with pytest.raises(ValueError, match="controller_kernel must be"):
         sim.Env(robot, controller_kernel="pallas")
+
+
+def test_off_a_gpu_the_default_is_impedax_step_itself():
+    """Off a GPU ``fused.step`` runs ``impedax.step`` (faster there than the lane program): bit for bit."""
+    assert jax.default_backend() == "cpu"
+    cfg = CONFIGS["sim-default"]
+    s, m, c = _inputs(cfg)
+    out = jax.jit(lambda s, m, c: fused.step(cfg, s, m, c))(s, m, c)
+    ref = jax.jit(lambda s, m, c: ix.step(cfg, s, m, c))(s, m, c)
+    for x, r in zip(jax.tree_util.tree_leaves(out), jax.tree_util.tree_leaves(ref)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(r))

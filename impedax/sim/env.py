@@ -128,7 +128,7 @@ class Env:
       impl: MJX implementation (``"jax"`` is needed for gradients).
       controller_kernel: how the control step is compiled: ``"xla"`` (default: :func:`impedax.step`, XLA's
         kernels) or ``"fused"`` (:func:`impedax.fused.step`: the same step as one Pallas kernel for all envs'
-        arms on a GPU, the ``jnp`` lane program elsewhere; derivatives are :func:`impedax.step`'s). Needs a
+        arms on a GPU, :func:`impedax.step` elsewhere; derivatives are :func:`impedax.step`'s). Needs a
         config without an SVD or eigendecomposition (:func:`impedax.fused.supported`: the default config is).
       home: the arms' start pose (:class:`HomePose`, root frames); default: the robot's home keyframe.
         The task is bound (:meth:`Task.bind`) against the keyframe's pose in either case.
