@@ -580,6 +580,14 @@ def target_compile(fn, args, target: str | None, options=None):
 
     if target is None:
         return jax.jit(fn).lower(*args).compile(options)
+    return target_lower(fn, args, target).compile()
+
+
+def target_lower(fn, args, target: str):
+    """``jax.jit(fn)`` lowered (not compiled) for a :data:`GPU_TARGETS` GPU without one: the arguments as abstract
+    shapes on that device, Pallas kernels lowered for its kind (``kernel_sass.py`` reads their Triton IR)."""
+    import jax
+
     if target not in _TARGET_SHARDING:
         from jax.experimental import topologies
 
@@ -594,7 +602,7 @@ def target_compile(fn, args, target: str | None, options=None):
     sh = _TARGET_SHARDING[target]
     abstract = jax.tree_util.tree_map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=sh), args)
     with jax.sharding.use_abstract_mesh(_abstract_target_mesh(target)):  # the device kind Pallas lowers for
-        return jax.jit(fn).lower(*abstract).compile()
+        return jax.jit(fn).lower(*abstract)
 
 
 def _abstract_target_mesh(target: str):

@@ -156,12 +156,14 @@ def _plan(items):
 
 
 def _input_plan(leaves_meta, aliases):
-    """How the kernel receives each input leaf (:func:`_plan`): the state fields written in place and the unbatched
-    leaves are operands of their own; every other batched leaf (the measurement, the command) is a column range of
-    one packed operand per dtype, which XLA computes in one concatenating kernel instead of one kernel per field,
-    and which the kernel reads as one tile."""
+    """How the kernel receives each input leaf (:func:`_plan`): the state fields written in place are operands of
+    their own; every other leaf (the measurement, the command, the filter parameters) is a column range of one
+    packed operand per dtype, which XLA computes in one concatenating kernel instead of one kernel per field, and
+    which the kernel reads as one tile. An unbatched leaf (shared by every robot, e.g. constant gains) is repeated
+    on every row of it: as an operand of its own, XLA would materialise each broadcast constant with a kernel of its
+    own every step (2 per closed-loop step, session 25)."""
     aliased = {i for i, _ in aliases}
-    return _plan([(shape, dtype, not batched or i in aliased) for i, (shape, batched, dtype) in enumerate(leaves_meta)])
+    return _plan([(shape, dtype, i in aliased) for i, (shape, batched, dtype) in enumerate(leaves_meta)])
 
 
 def _output_plan(out_meta, aliases):
@@ -206,8 +208,9 @@ def _store_rows(plt, pl, ref, rows, mask, block, lanes_k):
 
 
 def _kernel_body(closed, leaves_meta, plan, packed, n_operands, out_meta, out_plan, out_packed, n_robots, block):
-    """The kernel: per program, ``block`` robots' inputs read (a packed operand as one tile, the other operands
-    entry by entry), the lane program, the outputs written (packed outputs as one tile each)."""
+    """The kernel: per program, ``block`` robots' inputs read (a packed operand as one tile, a state field as one
+    masked tile or, of one entry per robot, as one load), the lane program, the outputs written (packed outputs as
+    one tile each)."""
     from jax.experimental import pallas as pl
     from jax.experimental.pallas import triton as plt
 
@@ -235,12 +238,9 @@ def _kernel_body(closed, leaves_meta, plan, packed, n_operands, out_meta, out_pl
             elif batched and len(shape) == 1 and shape[0] > 1:  # a row of k entries: one masked tile of 2^j >= k
                 cols = _load_rows(plt, pl, ref, rows, mask, block, shape[0])
                 entry = lambda idx, cols=cols: cols[idx[0]]  # noqa: E731
-            elif batched:
+            else:  # a batched state field of one entry per robot
                 entry = lambda idx, ref=ref: plt.load(ref.at[(rows,) + tuple(jnp.int32(i) for i in idx)], mask=mask,  # noqa: E731
                                                       other=0)
-            else:
-                entry = lambda idx, ref=ref: jnp.broadcast_to(ref[tuple(jnp.int32(i) for i in idx)] if idx  # noqa: E731
-                                                              else ref[...], lane_shape)
             args.append(lanes.lanes_of(np.empty(shape), entry))
         outs = lanes.evaluate(closed, *args, lane_shape=lane_shape)
         columns = {g: {} for g in range(len(out_packed))}
@@ -280,7 +280,10 @@ def _pallas_forward(closed, leaves_meta, out_meta, n_robots, block, interpret, a
             operands[operand] = values[i]
     first_packed = len(operands) - len(packed)
     for g, (dtype, members, width) in enumerate(packed):
-        cols = [values[i].reshape(n_robots, -1).astype(dtype) for i, _ in members]
+        cols = [(values[i].reshape(n_robots, -1) if leaves_meta[i][1] else
+                 jnp.broadcast_to(jnp.reshape(values[i], (1, -1)),
+                                  (n_robots, int(np.prod(leaves_meta[i][0], dtype=int))))).astype(dtype)
+                for i, _ in members]
         used = sum(c.shape[1] for c in cols)
         if width > used:
             cols.append(jnp.zeros((n_robots, width - used), dtype))

@@ -101,3 +101,25 @@ def test_loop_body_kernels_counts_one_iteration():
     assert whole["while_loops"] == 1 and whole["library_calls"] == 4, whole
     assert step["step_library_calls"] == 1 and 1 <= step["step_kernels"] < whole["kernels"], (step, whole)
     assert bk.loop_body_kernels(jax.jit(lambda x: x @ w).lower(jnp.ones((4, 8))).compile().as_text()) == {}
+
+
+def test_kernel_sass_reads_control_bits():
+    """kernel_sass.py's reading of ``cuobjdump -sass`` (no GPU, no Triton): one instruction per pair of encoding
+    words, predicates stripped from the opcode, the stall count from bits 41-44 and a scoreboard wait from bits
+    52-57 of the second word; a ``ptxas -v`` report's registers and spills."""
+    from experiments import kernel_sass as ks
+
+    def instr(addr, text, stall, wait):
+        high = (stall << 41) | (wait << 52) | 0x000FE20000000000 & ~(0xF << 41) & ~(0x3F << 52)
+        return (f"        /*{addr:04x}*/                   {text} ;   /* 0x00000a00ff017b82 */\n"
+                f"                                                  /* 0x{high:016x} */\n")
+    sass = ("        code for sm_90a\n" + instr(0, "LDG.E.128 R4, desc[UR4][R2.64]", 1, 0)
+            + instr(0x10, "@!P0 FFMA R5, R4, R4, R5", 4, 1) + instr(0x20, "MUFU.RSQ R6, R5", 2, 0)
+            + instr(0x30, "BAR.SYNC.DEFER_BLOCKING 0x0", 13, 2) + "        .L_x_0:\n")
+    out = ks.parse_sass(sass)
+    assert out["sass_instructions"] == 4 and out["stall_cycles"] == 20 and out["scoreboard_waits"] == 2, out
+    assert out["global_loads"] == 1 and out["special_function"] == 1 and out["barriers"] == 1, out
+    assert out["top_ops"]["FFMA"] == 1, out
+    report = ("ptxas info    : Function properties for k\n    0 bytes stack frame, 8 bytes spill stores, "
+              "4 bytes spill loads\nptxas info    : Used 226 registers, used 1 barriers\n")
+    assert ks.parse_ptxas(report) == dict(registers=226, spill_bytes=12, stack_bytes=0)
