@@ -316,10 +316,15 @@ _SMALL_SUM_USERS = ("impedax.linalg", "impedax.orientation", "impedax.faults")
 class use_impl:
     """Context manager: ``"legacy"`` patches the 922ba4b projectors into ``impedax.nullspace`` and the
     922ba4b matrix-vector products into ``impedax.controller``; ``"reduce"`` the sums over small axes as
-    ``jnp.sum`` (XLA ``reduce``; the CPU hands them to YNNPACK) instead of ``impedax.linalg.small_sum``."""
+    ``jnp.sum`` (XLA ``reduce``; the CPU hands them to YNNPACK) instead of ``impedax.linalg.small_sum``;
+    ``"fused"`` / ``"lanes"`` ``impedax.fused.step`` for ``impedax.step`` (``"fused@32"``: 32 robots per kernel
+    program instead of ``fused.BLOCK``)."""
 
     def __init__(self, impl: str):
-        self.impl = impl
+        name, _, block = impl.partition("@")
+        if block and name != "fused":
+            raise ValueError(f"impl {impl!r}: '@block' only for 'fused'")
+        self.impl, self.block = name, int(block) if block else None
 
     def __enter__(self):
         from impedax import controller as ctl
@@ -347,7 +352,8 @@ class use_impl:
             from impedax import fused
 
             self.saved_step = impedax.step
-            impedax.step = functools.partial(fused.step, impl="pallas" if self.impl == "fused" else "lanes")
+            impedax.step = functools.partial(fused.step, impl="pallas" if self.impl == "fused" else "lanes",
+                                             block=self.block or fused.BLOCK)
         elif self.impl != "current":
             raise ValueError(f"unknown impl {self.impl!r}")
         return self
@@ -648,7 +654,8 @@ def main():
                    help="add the mjx-step and physics-step cases (compiles an MJX step each)")
     p.add_argument("--impl", default="current",
                    help="current,legacy,reduce,fused (legacy: the 922ba4b projectors; reduce: jnp.sum for small sums; fused: "
-                        "impedax.fused.step for impedax.step, the controller as one Pallas kernel; lanes: its "
+                        "impedax.fused.step for impedax.step, the controller as one Pallas kernel, fused@32: 32 robots per "
+                        "program; lanes: its "
                         "lane program as XLA code)")
     p.add_argument("--batches", default="64", help="comma-separated batch sizes (default 64)")
     p.add_argument("--time", action="store_true", help="also time each case in a lax.scan")

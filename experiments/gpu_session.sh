@@ -34,9 +34,10 @@ want kernels_cl && part kernels_cl ${KC_S:-240} bench_kernels.py --mjx --per-ste
 # fused (session 24, issue 14): the control step as one Pallas kernel (impedax.fused, Env(controller_kernel="fused"))
 # beside impedax.step and the physics alone in one run, and its kernels on the GPU itself (deviceless: the step 14 -> 1
 # kernel, the closed loop 159 -> 144 per step at 4 096, H200 target; PERFORMANCE.md session 24). Short form (~4 min, one
-# call on little device time): PARTS="fused kernels_fused" CL_B=4096 FU_S=140 KF_B=4096 KF_PS= KF_S=60
+# call on little device time): PARTS="fused kernels_fused" CL_B=4096 FU_S=140 KF_B=4096 KF_PS= KF_S=90. fused@32: 32
+# robots per kernel program (session 25's static SASS reading, kernel_sass.py: 7 % fewer stall cycles than 128)
 want fused && part fused ${FU_S:-240} bench_closed_loop.py --mjx --batches ${CL_B:-4096,32768} --steps 200 --repeat 2 --iterations 1 --ls-iterations 4 --variants physics,impedax,impedax-fused
-want kernels_fused && part kernels_fused ${KF_S:-200} bench_kernels.py --impl current,fused --time ${KF_PS---per-step} --batches ${KF_B:-1024,4096} --cases step-exact-cholesky
+want kernels_fused && part kernels_fused ${KF_S:-200} bench_kernels.py --impl ${KF_IMPL:-current,fused,fused@32} --time ${KF_PS---per-step} --batches ${KF_B:-1024,4096} --cases step-exact-cholesky
 want gradients_tune && part gradients_tune ${GT_S:-110} bench_gradients.py --horizons 300 --batches 256 --repeat 3 --variants off/full/default,solver/straight_through/default
 # tuning (issue 15; TUNING): one task per part; the test set is the same 1024 envs (fixed seeds) in every tuning
 # part. Measured on an H200 (session 4, results/gpu/2026-12-16-s4): t14_track got through adam, many and cmaes in

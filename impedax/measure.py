@@ -65,21 +65,10 @@ def jacobian_from_axes(axis, anchor, site_pos, hinge, moves):
     (..., n, 3) and the site position (..., 3): ``axis x (p - anchor)`` / ``axis`` for a hinge, ``axis`` / 0
     for a slide, 0 for a joint that does not move the site (``hinge``, ``moves``: (..., n) static masks of
     :func:`_static_joint_info`); the columns of ``mj_jacSite``, transposed."""
-    jacp, jacr = _jacobian_components(axis, anchor, site_pos, hinge, moves)
-    return jnp.stack(jacp, -1), jnp.stack(jacr, -1)
-
-
-def _jacobian_components(axis, anchor, site_pos, hinge, moves):
-    """:func:`jacobian_from_axes` as its world x, y, z components, ``(jacp, jacr)``: three (..., n) arrays
-    each. Elementwise (the cross product written out), so that XLA fuses it into whatever consumes it (as
-    ``jnp.cross`` and a transpose it is a GPU kernel of its own per control step, session 25)."""
-    hinge = jnp.asarray(hinge)
-    moves = jnp.asarray(moves, axis.dtype)
-    a = [axis[..., c] for c in range(3)]
-    d = [site_pos[..., None, c] - anchor[..., c] for c in range(3)]
-    cross = [a[(c + 1) % 3] * d[(c + 2) % 3] - a[(c + 2) % 3] * d[(c + 1) % 3] for c in range(3)]
-    jacp = [jnp.where(hinge, cross[c], a[c]) * moves for c in range(3)]
-    jacr = [jnp.where(hinge, a[c], jnp.zeros_like(a[c])) * moves for c in range(3)]
+    hinge = jnp.asarray(hinge)[..., None]
+    moves = jnp.asarray(moves, axis.dtype)[..., None]
+    jacp = jnp.where(hinge, jnp.cross(axis, site_pos[..., None, :] - anchor), axis) * moves
+    jacr = jnp.where(hinge, axis, jnp.zeros_like(axis)) * moves
     return jacp, jacr
 
 
@@ -110,15 +99,14 @@ def measure_mjx(mx, dx, arm) -> Measurement:
 
     # geometric Jacobian from the joint axes/anchors (world frame), (n, 3) each
     p = dx.site_xpos[site_id]
-    jacp, jacr = _jacobian_components(dx.xaxis[jid], dx.xanchor[jid], p, hinge, moves)  # 3 x (n,) each
+    jacp, jacr = jacobian_from_axes(dx.xaxis[jid], dx.xanchor[jid], p, hinge, moves)
 
     # root frame = base body frame
     rot_b = dx.xmat[base]  # columns: base axes in world
     pos_b = dx.xpos[base]
     position = small_sum(rot_b * (p - pos_b)[:, None], 0)  # R^T (p - p_b), elementwise (no dot)
-    # (6, n) = [R^T jacp^T; R^T jacr^T], row by row: row r = sum_k R[k, r] jac_k (elementwise, no dot or transpose)
-    jacobian = jnp.stack([rot_b[0, r] * j[0] + rot_b[1, r] * j[1] + rot_b[2, r] * j[2]
-                          for j in (jacp, jacr) for r in range(3)], 0)
+    # (6, n) = [R^T jacp^T; R^T jacr^T], the products elementwise (no dot)
+    jacobian = jnp.concatenate([small_sum(j[:, :, None] * rot_b[None], 1) for j in (jacp, jacr)], 1).T
     q_site = _quat_mul(dx.xquat[site_body], jnp.asarray(mx.site_quat[site_id], dtype=p.dtype))
     orientation = _quat_mul(_quat_conj(dx.xquat[base]), q_site)
 
