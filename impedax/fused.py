@@ -23,6 +23,13 @@ one per packed operand and output, one masked tile per ``(n, k)`` state field (m
 CPU: the step 49 s with one memory operation per entry, 11.6 s with tiles). JAX's persistent compilation cache
 (:mod:`impedax.compile_cache`, the CLI's ``--compile-cache``) keeps the compiled kernel between runs.
 
+Machine code (read without a GPU by ``experiments/kernel_sass.py``: the kernel's Triton IR compiled for sm_90a):
+226 registers, no spills, ~3 800 instructions per thread; at simulation sizes (one warp per SM scheduler) the
+kernel's time is that instruction stream's latency, ~4 us of issue time at 1.98 GHz by the stall counts ptxas
+writes, not yet timed on a GPU. Pallas' Triton backend is deprecated as of jax 0.11 (a ``jax-pallas-triton``
+DeprecationWarning at lowering; Mosaic GPU is its successor): the lane program is plain ``jnp`` over lanes, so a
+port concerns :func:`_kernel_body`'s loads and stores only.
+
 Supported configs: the projectors without a decomposition (``nullspace="damped"``, or ``"exact"`` with
 ``exact_solver="cholesky"``); the SVD and the eigendecomposition of the others have no scalar form here
 (``ValueError``).
