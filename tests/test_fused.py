@@ -69,6 +69,8 @@ def test_lane_program_matches_step(name):
 
 
 def test_lane_program_broadcast_command_traced_filters_and_batch_shapes():
+    """Shared (unbatched) inputs: a command for all robots and traced filter parameters; in the kernel they ride
+    in the packed operand, repeated on every row (checked in the interpreter for the (2, 3) batch)."""
     cfg = CONFIGS["damped-ee-frames"]
     filt = FilterParams(jnp.asarray(0.2), jnp.asarray(0.9), jnp.asarray(0.4), jnp.asarray(1.0))
     for batch, batched_command in (((2, 3), False), ((), False), ((B,), True)):
@@ -76,6 +78,9 @@ def test_lane_program_broadcast_command_traced_filters_and_batch_shapes():
         ref = ix.step(cfg, s, m, c, filters=filt)
         out = jax.jit(lambda s, m, c, f: fused.step(cfg, s, m, c, f, impl="lanes"))(s, m, c, filt)
         _assert_same(out, ref)
+        if batch == (2, 3):
+            out = jax.jit(lambda s, m, c, f: fused.step(cfg, s, m, c, f, block=4, impl="interpret"))(s, m, c, filt)
+            _assert_same(out, ref)
 
 
 def _bad(m, c, s):
