@@ -149,6 +149,11 @@ def main():
     p.add_argument("--clock-ghz", type=float, default=1.98, help="SM clock for issue_us (H100/H200 SXM boost: 1.98)")
     a = p.parse_args()
     os.environ.setdefault("JAX_SKIP_CUDA_CONSTRAINTS_CHECK", "1")
+    try:
+        import triton  # noqa: F401
+    except ImportError:
+        raise SystemExit("kernel_sass.py compiles the kernel with the official Triton compiler: pip install triton "
+                         "(with jax-cuda12-plugin of jax's version; no GPU needed)") from None
     info = bc.machine_info()
     rows = []
     cols = ["case", "block", "registers", "spill_bytes", "shared_bytes", "sass_instructions", "global_loads",
