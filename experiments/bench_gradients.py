@@ -47,6 +47,9 @@ own glue and unattributed copies; forward vs transposed ops).
 MJX's constraint solver is a ``while_loop`` (no reverse mode) unless ``--iterations 1`` (the default here);
 the line search is a fixed-length scan. On the 2-core CPU, XLA needs minutes to compile the reverse pass
 (seen: 216 s), so even ``--quick`` takes several minutes there; the figures that matter come from a GPU.
+``--target h100`` / ``h200`` compiles the same programs for that GPU without one (as ``bench_kernels.py
+--target``): compile times (of this machine's CPU), kernel counts and memory (``*_temp_MB``: the reverse
+pass's temporaries on the card), nothing run.
 """
 
 from __future__ import annotations
@@ -54,7 +57,7 @@ from __future__ import annotations
 import time
 
 import _bench_common as bc
-from bench_kernels import count_kernels, kernels_by_source
+from bench_kernels import count_kernels, kernels_by_source, target_compile
 
 GOAL_RATIO = 4.0
 
@@ -170,7 +173,14 @@ def main():
     p.add_argument("--variants", default=None,
                    help="REMAT/SOLVER_GRAD/PHYSICS,... (see the module docstring); overrides --checkpoint")
     p.add_argument("--no-kernels", action="store_true", help="skip the kernel counts of the compiled programs")
+    p.add_argument("--target", choices=("h100", "h200"), default=None,
+                   help="compile for this GPU without one (bench_kernels.py --target; needs jax-cuda12-plugin): "
+                        "compile times, kernel counts and the programs' memory only, nothing run")
     a = p.parse_args()
+    if a.target:  # the plugin's check of the CUDA libraries is for running, not for compiling
+        import os
+
+        os.environ.setdefault("JAX_SKIP_CUDA_CONSTRAINTS_CHECK", "1")
     import jax
     import numpy as np
 
@@ -203,7 +213,8 @@ def main():
                     todo = todo[1:]
                 for name, f in todo:
                     t0 = time.perf_counter()
-                    compiled = f.lower(theta0, state).compile()
+                    compiled = target_compile(f, (theta0, state), a.target) if a.target else \
+                        f.lower(theta0, state).compile()
                     row[f"{name}_compile_s"] = time.perf_counter() - t0
                     if not a.no_kernels:
                         kc = count_kernels(compiled.as_text())
@@ -211,6 +222,11 @@ def main():
                         row[f"{name}_library_calls"] = kc["library_calls"]
                         row[f"{name}_while_loops"] = kc["while_loops"]
                         row[f"{name}_kernels_by_source"] = kernels_by_source(compiled.as_text())
+                    if a.target:  # compiled for a GPU that is not here: nothing runs
+                        row.update({f"{name}_{k}": v for k, v in _mem(compiled).items()})
+                        if name == "forward":
+                            forward_done[physics] = {k: v for k, v in row.items() if k.startswith("forward_")}
+                        continue
                     out = jax.block_until_ready(compiled(theta0, state))
                     best = float("inf")
                     for _ in range(repeat):
@@ -239,17 +255,23 @@ def main():
                                                                                              1e-30))
                         row["grad_cos_baseline"] = float(gvec @ base[1] / max(np.linalg.norm(gvec)
                                                                                 * np.linalg.norm(base[1]), 1e-30))
-                row["grad_over_forward"] = row["grad_s"] / row["forward_s"]
-                row["goal<4x"] = "yes" if row["grad_over_forward"] < GOAL_RATIO else "no"
-                row["env_steps_per_s_forward"] = B * T / row["forward_s"]
+                if a.target:
+                    row["target"] = a.target
+                else:
+                    row["grad_over_forward"] = row["grad_s"] / row["forward_s"]
+                    row["goal<4x"] = "yes" if row["grad_over_forward"] < GOAL_RATIO else "no"
+                    row["env_steps_per_s_forward"] = B * T / row["forward_s"]
                 rows.append(row)
                 print(bc.table([row], [k for k, v in row.items() if not isinstance(v, dict)]), flush=True)
                 for k in [k for k, v in row.items() if isinstance(v, dict)]:
                     print(f"  {k}: {row[k]}", flush=True)
                 bc.write_json(a.out, "gradients_partial", dict(machine=info, rows=rows, partial=True), quiet=True)
     what = "panda_wipe" if a.task == "wipe" else f"{a.robot} Reach"
+    where = f"{a.target} (deviceless compile on {info['cpu']})" if a.target else f"{info['device_kind']} ({info['backend']})"
+    if a.target:
+        info["target"] = a.target
     title = (f"one tuning iteration vs forward rollout, {what}, solver {a.iterations}/{a.ls_iterations} "
-             f"iterations, {info['device_kind']} ({info['backend']})")
+             f"iterations, {where}")
     print(bc.table(rows, ["batch", "horizon", "checkpoint", "solver_grad", "physics", "gradient", "forward_s", "grad_s",
                           "grad_over_forward", "goal<4x", "forward_temp_MB", "grad_temp_MB", "grad_device_peak_MB",
                           "forward_compile_s", "grad_compile_s", "forward_kernels", "grad_kernels", "loss_rel_diff",
