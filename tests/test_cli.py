@@ -62,6 +62,7 @@ def test_dynamics_grad_choices_are_the_backends():
     (["demo", "--delta-tau-max", "0"], "--delta-tau-max: expected a finite number > 0"),
     (["demo", "--controller-kernel", "fused", "--nullspace", "dynamic"], "--controller-kernel fused needs"),
     (["demo", "--controller-kernel", "pallas"], "invalid choice: 'pallas'"),
+    (["tune", "--controller-kernel", "fused", "--nullspace", "dynamic"], "--controller-kernel fused needs"),
 ])
 def test_bad_arguments_exit_2(argv, msg, capsys):
     assert cli.main(argv) == 2
@@ -285,7 +286,7 @@ def test_tune_command_wiring(tmp_path, monkeypatch, capsys):
 
     def fake_tune(objective, states, optimizer, n_iters, patience, progress, out_dir, projected):
         seen.update(projected=projected, n_steps=objective.n_steps, backend=objective.env.backend, iters=objective.env.model.opt.iterations,
-                    dynamics_grad=objective.env.engine.dynamics_grad,
+                    dynamics_grad=objective.env.engine.dynamics_grad, kernel=objective.env.controller_kernel,
                     truncate=objective.truncate, parallel=objective.parallel, terms=set(objective.loss.weights),
                     batch=int(states.time.shape[0]), n_iters=n_iters,
                     k0=np.asarray(objective.space.constrain(objective.space.init()).stiffness))
@@ -299,7 +300,8 @@ def test_tune_command_wiring(tmp_path, monkeypatch, capsys):
     out = tmp_path / "tune"
     assert cli.main(["tune", "--envs", "2", "--steps", "30", "--iterations", "2", "--stiffness", "300", "30",
                      "--eval-envs", "2", "--eval-steps", "100", "--truncate", "10", "--parallel", "--projected",
-                     "--out", str(out)]) == 0
+                     "--controller-kernel", "fused", "--out", str(out)]) == 0
+    assert seen["kernel"] == "fused"  # the tuned env's forward rollouts run impedax.fused (was ignored before session 25)
     assert seen["projected"] and seen["backend"] == "mjx" and seen["iters"] == 1 and seen["n_steps"] == 30 and seen["batch"] == 2
     assert seen["truncate"] == 10 and seen["parallel"]
     assert seen["n_iters"] == 2

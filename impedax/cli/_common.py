@@ -96,18 +96,24 @@ def make_setup(args):
     return robot, task, cfg, rnd
 
 
-def make_env(args, backend: str):
-    """Robot and :class:`impedax.sim.Env` from the simulation/controller flags."""
-    from impedax import sim
-
+def controller_kernel(args, cfg) -> str:
+    """``--controller-kernel``, checked against the controller config (``UsageError`` where it cannot be fused)."""
     from impedax import fused
 
-    robot, task, cfg, rnd = make_setup(args)
     kernel = getattr(args, "controller_kernel", "xla")
     if kernel == "fused" and not fused.supported(cfg):
         raise UsageError(f"--controller-kernel fused needs --nullspace damped or exact, not {args.nullspace!r} "
                          "(its projector has no one-kernel form)")
-    return robot, sim.Env(robot, cfg, task=task, backend=backend, randomization=rnd, controller_kernel=kernel)
+    return kernel
+
+
+def make_env(args, backend: str):
+    """Robot and :class:`impedax.sim.Env` from the simulation/controller flags."""
+    from impedax import sim
+
+    robot, task, cfg, rnd = make_setup(args)
+    return robot, sim.Env(robot, cfg, task=task, backend=backend, randomization=rnd,
+                          controller_kernel=controller_kernel(args, cfg))
 
 
 def _pieces(n_steps: int) -> int:

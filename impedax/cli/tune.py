@@ -17,8 +17,8 @@ from __future__ import annotations
 import time
 
 from impedax.cli._common import (UsageError, _device_line, _gpu_present, _out_dir, _say, _save_config, _setup_jax,
-                                 _throughput_line, gains_dict, make_gains, make_setup, metrics_table, run_rollout,
-                                 write_json)
+                                 _throughput_line, controller_kernel, gains_dict, make_gains, make_setup,
+                                 metrics_table, run_rollout, write_json)
 
 
 def run(args) -> int:
@@ -101,8 +101,10 @@ def run_tune(args) -> int:
     robot, task, cfg, rnd = make_setup(args)
     if args.continuous_force and not ("force" in task.loss().weights and getattr(task, "contacts", False)):
         raise UsageError(f"--continuous-force is for a contact task with a force term (wipe), not {args.task!r}")
+    kernel = controller_kernel(args, cfg)  # forward rollouts run it (search, validation); derivatives: impedax.step's
     try:
-        env = tuning.make_env(robot, task=task, controller=cfg, randomization=rnd, dynamics_grad=args.dynamics_grad)
+        env = tuning.make_env(robot, task=task, controller=cfg, randomization=rnd, dynamics_grad=args.dynamics_grad,
+                              controller_kernel=kernel)
     except ValueError as e:
         raise UsageError(f"--dynamics-grad {args.dynamics_grad}: {e}") from None
     zero_axes = (2,) if args.task == "wipe" else ()
