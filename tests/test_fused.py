@@ -201,6 +201,22 @@ def test_vmap_joins_the_robot_axis_in_one_kernel():
     assert text.count("pallas_call[") == 1 and "grid=(2,)" in text.replace(" ", "")
 
 
+def test_nested_vmap_population_by_envs_is_one_kernel():
+    """Black-box tuning's shape: ``vmap`` over a population of 2, each with its own command shared by its 3 envs
+    of 2 arms (an inner ``vmap``): one kernel for all 12 robots and ``impedax.step``'s values (the kernel in
+    Pallas' interpreter)."""
+    cfg = CONFIGS["sim-default"]
+    s, m, c = _inputs(cfg, batch=(2, 3, 2))
+    c = jax.tree_util.tree_map(lambda x: x[:, 0], c)
+
+    def nest(step):
+        return jax.vmap(jax.vmap(step, in_axes=(0, 0, None)), in_axes=(0, 0, 0))
+
+    f = nest(lambda s, m, c: fused.step(cfg, s, m, c, block=4, impl="interpret"))
+    _assert_same(jax.jit(f)(s, m, c), nest(lambda s, m, c: ix.step(cfg, s, m, c))(s, m, c))
+    assert str(jax.make_jaxpr(f)(s, m, c)).count("pallas_call[") == 1
+
+
 def test_env_with_the_fused_controller_runs_the_same_closed_loop(monkeypatch):
     """``Env(controller_kernel="fused")``: MuJoCo's C engine in the loop, 2 envs (the lane program, forced: off a GPU
     the default is ``impedax.step``), the same trajectories as the default controller; a config the kernel cannot
