@@ -49,7 +49,8 @@ def build_env(name, quick, soft=None, dynamics_grad="mjx", **solver):
     """(env, base gains Space, loss, description) of a set-up of the task registry
     (:func:`impedax.sim.tasks.get`: robot, task, randomization, start pose, gains space, loss) with the
     controller of :func:`controller`; ``soft``: kwargs of :func:`soften_contacts` (wiping robot only);
-    ``dynamics_grad`` and ``solver`` (``solver_iterations``, ``ls_iterations``): :func:`impedax.tuning.make_env`'s."""
+    ``dynamics_grad`` and ``solver`` (``solver_iterations``, ``ls_iterations``, ``controller_kernel``):
+    :func:`impedax.tuning.make_env`'s."""
     from impedax import tuning
     from impedax.sim import tasks
 

@@ -145,6 +145,10 @@ def parse(argv=None):
                    help="checkpoint option of impedax.sim.rollout for the gradient ('step', 'dots', 'solver', 'every:K')")
     p.add_argument("--solver-grad", default="full", choices=("full", "straight_through"),
                    help="MJX constraint solver in reverse mode (MJXBackend.solver_grad)")
+    p.add_argument("--controller-kernel", default="xla", choices=("xla", "fused"),
+                   help="the control step of every rollout: impedax.step (xla) or one Pallas kernel on a GPU (fused, "
+                        "impedax.fused: the forward rollouts of every method, black-box search and validation; the "
+                        "derivatives stay impedax.step's)")
     p.add_argument("--dynamics-grad", default="mjx", choices=("mjx", "tree", "tree_constraints"),
                    help="whose derivatives the gradient methods take (MJXBackend.dynamics_grad): MJX's own, "
                         "impedax.tree's at MJX's values ('tree', impedax.sim.tree_grad; free space only), or those "
@@ -304,7 +308,7 @@ def run_task(name, a, out: Path):
     from impedax.sim.policies import Gains
 
     t_task = time.perf_counter()
-    env, base, loss, desc = build_env(name, a.quick)
+    env, base, loss, desc = build_env(name, a.quick, controller_kernel=a.controller_kernel)
     if a.init:  # warm start: the same transforms and bounds, the file's gains as the start ("default" scores it)
         _, init_gains, meta = tuning.load_policy(a.init)
         if not isinstance(init_gains, Gains):
@@ -323,7 +327,8 @@ def run_task(name, a, out: Path):
         raise SystemExit("--soft-contact / --smooth-force / --continuous-force apply to panda_wipe only")
     if a.soft_contact or a.smooth_force or a.continuous_force or a.cut_at_contact:
         # gradients of a softened model, a smoother loss and/or cut at contact events; every score on the nominal
-        senv = build_env(name, a.quick, soft=dict(solref_time=a.soft_contact))[0] if a.soft_contact else env
+        senv = build_env(name, a.quick, soft=dict(solref_time=a.soft_contact),
+                         controller_kernel=a.controller_kernel)[0] if a.soft_contact else env
         gloss = (tuning.wiping_loss(smooth=True) if a.smooth_force else
                  tuning.with_continuous_force(loss) if a.continuous_force else loss)
         fade = dict(contact_fade=a.contact_fade) if a.continuous_force else {}

@@ -127,6 +127,35 @@ def test_tune_gains_validation_options_and_table():
     assert "validation env-steps" in tab.splitlines()[0] and tab.splitlines()[-1].endswith("| 30 (30) |")
 
 
+def test_tune_gains_controller_kernel_reaches_every_env(monkeypatch, tmp_path):
+    """tune_gains.py --controller-kernel fused: the task's env and the softened-contact env are built with it
+    (build_env intercepted before any rollout), and build_env hands it to the Env."""
+    import _tune_tasks
+    import tune_gains
+
+    seen = []
+
+    class _Stop(Exception):
+        pass
+
+    def fake_build_env(name, quick, soft=None, **kw):
+        seen.append((soft is not None, kw.get("controller_kernel")))
+        if soft is None:
+            return real(name, quick, **kw)
+        raise _Stop
+
+    real = _tune_tasks.build_env
+    monkeypatch.setattr(tune_gains, "build_env", fake_build_env)
+    a = tune_gains.parse(["--tasks", "panda_wipe", "--controller-kernel", "fused", "--soft-contact", "0.3",
+                          "--quick"])
+    try:
+        tune_gains.run_task("panda_wipe", a, tmp_path)
+    except _Stop:
+        pass
+    assert seen == [(False, "fused"), (True, "fused")]
+    assert real("panda_track", True, controller_kernel="fused")[0].controller_kernel == "fused"
+
+
 def test_truncation_bias_matches_differences_and_separates_the_windows(tmp_path):
     """experiments/truncation_bias.py at toy size in float64 with the tree's derivatives (the experiments'
     setting): the full-horizon gradient agrees with central differences of the loss (MJX's values) to a few % of
