@@ -134,6 +134,11 @@ def _store_dtype(dtype):
     return jnp.int8 if dtype == jnp.bool_ else dtype
 
 
+def _size(shape) -> int:
+    """Entries of an array of ``shape`` (1 for a scalar)."""
+    return int(np.prod(shape, dtype=int))
+
+
 def _pow2(k: int) -> int:
     return 1 << max(0, (k - 1).bit_length())
 
@@ -150,14 +155,14 @@ def _plan(items):
             operand += 1
         else:
             members = groups.setdefault(jnp.dtype(dtype), [])
-            offset = sum(int(np.prod(items[j][0], dtype=int)) for j, _ in members)
+            offset = sum(_size(items[j][0]) for j, _ in members)
             members.append((i, offset))
     packed = []
     for dtype, members in groups.items():
         for i, offset in members:
             plan[i] = (operand, offset)
         last, last_offset = members[-1]
-        packed.append((dtype, members, _pow2(last_offset + int(np.prod(items[last][0], dtype=int)))))
+        packed.append((dtype, members, _pow2(last_offset + _size(items[last][0]))))
         operand += 1
     return tuple(plan), tuple(packed)
 
@@ -232,8 +237,8 @@ def _kernel_body(closed, leaves_meta, plan, packed, n_operands, out_meta, out_pl
         lane_shape = (block,)
         tiles = {}
         for g, (_, _, width) in enumerate(packed):
-            tile = plt.load(in_refs[first_packed + g].at[rows, pl.ds(jnp.int32(0), width)], mask=jnp.broadcast_to(mask[:, None], (block, width)),
-                            other=0)
+            tile = plt.load(in_refs[first_packed + g].at[rows, pl.ds(jnp.int32(0), width)],
+                            mask=jnp.broadcast_to(mask[:, None], (block, width)), other=0)
             tiles[first_packed + g] = _columns(tile, width)
         args = []
         for (shape, batched, dtype), (operand, offset) in zip(leaves_meta, plan):
@@ -245,7 +250,7 @@ def _kernel_body(closed, leaves_meta, plan, packed, n_operands, out_meta, out_pl
             elif batched and len(shape) == 1 and shape[0] > 1:  # a row of k entries: one masked tile of 2^j >= k
                 cols = _load_rows(plt, pl, ref, rows, mask, block, shape[0])
                 entry = lambda idx, cols=cols: cols[idx[0]]  # noqa: E731
-            else:  # a batched state field of one entry per robot
+            else:  # a batched state field of one entry per robot, or of more dimensions: entry by entry
                 entry = lambda idx, ref=ref: plt.load(ref.at[(rows,) + tuple(jnp.int32(i) for i in idx)], mask=mask,  # noqa: E731
                                                       other=0)
             args.append(lanes.lanes_of(np.empty(shape), entry))
@@ -288,8 +293,7 @@ def _pallas_forward(closed, leaves_meta, out_meta, n_robots, block, interpret, a
     first_packed = len(operands) - len(packed)
     for g, (dtype, members, width) in enumerate(packed):
         cols = [(values[i].reshape(n_robots, -1) if leaves_meta[i][1] else
-                 jnp.broadcast_to(jnp.reshape(values[i], (1, -1)),
-                                  (n_robots, int(np.prod(leaves_meta[i][0], dtype=int))))).astype(dtype)
+                 jnp.broadcast_to(jnp.reshape(values[i], (1, -1)), (n_robots, _size(leaves_meta[i][0])))).astype(dtype)
                 for i, _ in members]
         used = sum(c.shape[1] for c in cols)
         if width > used:
@@ -316,8 +320,7 @@ def _pallas_forward(closed, leaves_meta, out_meta, n_robots, block, interpret, a
         if offset is None:
             o = raw[operand]
         else:
-            size = int(np.prod(shape, dtype=int))
-            o = raw[operand][:, offset:offset + size].reshape((n_robots,) + shape)
+            o = raw[operand][:, offset:offset + _size(shape)].reshape((n_robots,) + shape)
         outs.append(o.astype(jnp.bool_) if dtype == jnp.bool_ else o)
     return outs
 
@@ -394,20 +397,20 @@ def step(config: ControllerConfig, state, measurement, command, filters=None, *,
                          "nullspace='exact' with exact_solver='cholesky', or impedax.step")
     if block < 1 or block & (block - 1):
         raise ValueError(f"impedax.fused.step: block must be a power of two, got {block}")
-    batch = check_step_inputs(config, state, measurement, command, filters)
-    leaves, static = _split_inputs(state, measurement, command, filters)
-    avals = tuple((shape, jnp.dtype(x.dtype)) for x, shape, _ in leaves)
-    closed, out_tree, out_avals = _traced(config, static, avals)
-    n = int(np.prod(batch, dtype=int)) if batch else 1
-    leaves_meta = tuple((shape, batched, jnp.dtype(x.dtype)) for x, shape, batched in leaves)
-    out_meta = tuple((tuple(a.shape), jnp.dtype(a.dtype)) for a in out_avals)
-    flat_values = [x.reshape((n,) + shape) if batched else x for x, shape, batched in leaves]
     if impl is None:
         impl = "pallas" if jax.default_backend() in ("gpu", "cuda", "rocm") else "xla"
     if impl not in IMPLS:
         raise ValueError(f"impedax.fused.step: impl must be one of {IMPLS} or None, got {impl!r}")
-    if impl == "xla":
+    batch = check_step_inputs(config, state, measurement, command, filters)
+    if impl == "xla":  # no lane program: neither the split inputs nor the traced jaxpr are needed
         return _ctl._step_compiled(config, state, measurement, command, filters)
+    leaves, static = _split_inputs(state, measurement, command, filters)
+    avals = tuple((shape, jnp.dtype(x.dtype)) for x, shape, _ in leaves)
+    closed, out_tree, out_avals = _traced(config, static, avals)
+    n = _size(batch)
+    leaves_meta = tuple((shape, batched, jnp.dtype(x.dtype)) for x, shape, batched in leaves)
+    out_meta = tuple((tuple(a.shape), jnp.dtype(a.dtype)) for a in out_avals)
+    flat_values = [x.reshape((n,) + shape) if batched else x for x, shape, batched in leaves]
 
     def reference(*vals):
         s, m, c, f = _rebuild(static, [v.reshape(batch + meta[0]) if meta[1] else v
